@@ -1,0 +1,374 @@
+"""Supplies ``phi_+``: the intensity at which new states enter the state space (eq. 10).
+
+A supply is a nonnegative function ``phi_+(x)`` with total rate ``Phi_+ = int phi_+ dx``
+(eq. 21). Every supply here offers the same interface:
+
+- ``sample(N, rng) -> (n, N)``: N states drawn from ``phi_+ / Phi_+``;
+- ``pdf(x)``: the intensity ``phi_+(x)`` itself (the intensity ``nu`` included), state-first,
+  ``(n, *b) -> b``;
+- ``total``: ``Phi_+``;
+- ``on_grid(grid)``: ``phi_+`` at the grid nodes, shape ``grid.shape``; a ValueError naming
+  ``supply`` when none of its mass lies inside the grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import special, stats
+
+from densafe.grid import Grid
+
+__all__ = [
+    "Supply",
+    "Gaussian",
+    "TruncatedGaussian",
+    "Mixture",
+    "SampleSupply",
+    "as_generator",
+]
+
+Array = NDArray[np.float64]
+
+
+def as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
+    """A ``numpy.random.Generator`` from a generator, a seed, or None (fresh entropy)."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None or isinstance(rng, int | np.integer):
+        return np.random.default_rng(rng)
+    raise TypeError(f"`rng` must be a numpy Generator, an int seed or None, got {type(rng)}")
+
+
+class Supply:
+    """Base class: the contract every supply implements.
+
+    Subclasses set :attr:`ndim` and :attr:`total` and implement :meth:`sample` and
+    :meth:`pdf`. :meth:`on_grid` evaluates :meth:`pdf` at the nodes unless overridden.
+    """
+
+    ndim: int
+    total: float
+
+    def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
+        """Draw ``N`` states from ``phi_+ / Phi_+``; shape ``(n, N)``."""
+        raise NotImplementedError
+
+    def pdf(self, x: ArrayLike) -> Array:
+        """The intensity ``phi_+(x)``, ``x`` of shape ``(n, *b)`` -> shape ``b``."""
+        raise NotImplementedError
+
+    def on_grid(self, grid: Grid) -> Array:
+        """``phi_+`` at the grid nodes, shape ``grid.shape``.
+
+        Raises
+        ------
+        ValueError
+            If the grid's dimension differs, or the supply has no mass at any node.
+        """
+        self._check_grid(grid)
+        return self._check_mass(grid, np.asarray(self._on_grid_raw(grid), dtype=float))
+
+    def _on_grid_raw(self, grid: Grid) -> Array:
+        return np.asarray(self.pdf(grid.points()), dtype=float)
+
+    # ---------------------------------------------------------------- helpers
+    def _check_grid(self, grid: Grid) -> None:
+        if grid.ndim != self.ndim:
+            raise ValueError(
+                f"`supply` has {self.ndim} states but the grid has {grid.ndim} axes"
+            )
+
+    def _check_mass(self, grid: Grid, phi: Array) -> Array:
+        if not np.all(np.isfinite(phi)):
+            raise ValueError("`supply` is not finite at some grid node")
+        if not phi.sum() > 0:
+            raise ValueError(
+                f"`supply` has no mass inside the grid {grid!r}: phi_+ is zero at every node"
+            )
+        return phi
+
+    def _states(self, x: ArrayLike) -> Array:
+        xa = np.asarray(x, dtype=float)
+        if xa.ndim == 0 or xa.shape[0] != self.ndim:
+            raise ValueError(
+                f"`x` must have shape (n, ...) with n = {self.ndim} states first, got {xa.shape}"
+            )
+        return xa
+
+    @staticmethod
+    def _count(N: int) -> int:
+        if int(N) != N or N < 0:
+            raise ValueError(f"`N` must be a nonnegative integer, got {N!r}")
+        return int(N)
+
+
+def _mean_cov(mean: ArrayLike, cov: ArrayLike) -> tuple[Array, Array]:
+    mu = np.atleast_1d(np.asarray(mean, dtype=float))
+    if mu.ndim != 1:
+        raise ValueError(f"`mean` must be 1-D, got shape {mu.shape}")
+    S = np.asarray(cov, dtype=float)
+    if S.ndim == 0:
+        S = S * np.eye(mu.size)
+    elif S.ndim == 1:
+        S = np.diag(S)
+    if S.shape != (mu.size, mu.size):
+        raise ValueError(f"`cov` must be ({mu.size}, {mu.size}), got shape {S.shape}")
+    if not np.allclose(S, S.T) or np.any(np.linalg.eigvalsh(0.5 * (S + S.T)) <= 0):
+        raise ValueError("`cov` must be symmetric positive definite")
+    return mu, 0.5 * (S + S.T)
+
+
+def _intensity(nu: float) -> float:
+    nu = float(nu)
+    if not (np.isfinite(nu) and nu > 0):
+        raise ValueError(f"`intensity` must be positive and finite, got {nu}")
+    return nu
+
+
+class Gaussian(Supply):
+    """``phi_+(x) = nu * N(x | mean, cov)`` on all of R^n; ``Phi_+ = nu``.
+
+    Parameters
+    ----------
+    mean : array_like, shape (n,)
+    cov : array_like, shape (n, n), (n,) (diagonal) or scalar (times identity)
+    intensity : float
+        ``nu``.
+    """
+
+    def __init__(self, mean: ArrayLike, cov: ArrayLike, intensity: float = 1.0) -> None:
+        self.mean, self.cov = _mean_cov(mean, cov)
+        self.ndim = self.mean.size
+        self.intensity = _intensity(intensity)
+        self._chol = np.linalg.cholesky(self.cov)
+        self._prec = np.linalg.inv(self.cov)
+        self._lognorm = -0.5 * (
+            self.ndim * np.log(2 * np.pi) + np.linalg.slogdet(self.cov)[1]
+        )
+        self.total = self.intensity
+
+    def __repr__(self) -> str:
+        return (
+            f"Gaussian(mean={self.mean.tolist()}, cov={self.cov.tolist()}, "
+            f"intensity={self.intensity})"
+        )
+
+    def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
+        N = self._count(N)
+        z = as_generator(rng).standard_normal((self.ndim, N))
+        return self.mean[:, None] + self._chol @ z
+
+    def _density(self, xa: Array) -> Array:
+        d = xa - self.mean.reshape((-1,) + (1,) * (xa.ndim - 1))
+        q = np.einsum("i...,ij,j...->...", d, self._prec, d)
+        return np.asarray(np.exp(self._lognorm - 0.5 * q))
+
+    def pdf(self, x: ArrayLike) -> Array:
+        return self.intensity * self._density(self._states(x))
+
+
+class TruncatedGaussian(Gaussian):
+    """``nu * N(x | mean, cov)`` restricted to the box ``[lo, hi]`` (Sec. V), zero outside.
+
+    The density is *not* renormalized: ``Phi_+ = nu * P(box)`` under ``N(mean, cov)``, as in
+    the paper's ``phi_+(x) = nu p(x | mu, Sigma) 1_{X_0}(x)``. ``P(box)`` is exact: a product
+    of 1-D normal CDF differences for diagonal ``cov``, ``scipy.stats.multivariate_normal.cdf``
+    (Genz's algorithm, inclusion-exclusion over the corners) otherwise.
+
+    Sampling is exact: rejection from ``N(mean, cov)`` in vectorized batches; when the
+    acceptance rate is below 5% and ``cov`` is diagonal, exact per-axis inverse-CDF sampling
+    (``scipy.stats.truncnorm``) is used instead.
+
+    Parameters
+    ----------
+    mean, cov, intensity : as :class:`Gaussian`
+    lo, hi : array_like, shape (n,)
+        The box; ``lo < hi``.
+    """
+
+    def __init__(
+        self,
+        mean: ArrayLike,
+        cov: ArrayLike,
+        lo: ArrayLike,
+        hi: ArrayLike,
+        intensity: float = 1.0,
+    ) -> None:
+        super().__init__(mean, cov, intensity)
+        lo_a = np.atleast_1d(np.asarray(lo, dtype=float))
+        hi_a = np.atleast_1d(np.asarray(hi, dtype=float))
+        if lo_a.shape != (self.ndim,) or hi_a.shape != (self.ndim,):
+            raise ValueError(
+                f"`lo` and `hi` must have shape ({self.ndim},), got {lo_a.shape} and {hi_a.shape}"
+            )
+        if np.any(lo_a >= hi_a):
+            k = int(np.argmax(lo_a >= hi_a))
+            raise ValueError(f"`lo` must be below `hi`; axis {k}: {lo_a[k]} >= {hi_a[k]}")
+        self.lo, self.hi = lo_a, hi_a
+        self.diagonal = bool(np.all(self.cov == np.diag(np.diag(self.cov))))
+        self.probability = self._box_probability()
+        if not self.probability > 0:
+            raise ValueError(
+                "`lo`/`hi`: the box has zero probability under N(mean, cov) (underflow)"
+            )
+        self.total = self.intensity * self.probability
+
+    def __repr__(self) -> str:
+        return (
+            f"TruncatedGaussian(mean={self.mean.tolist()}, cov={self.cov.tolist()}, "
+            f"lo={self.lo.tolist()}, hi={self.hi.tolist()}, intensity={self.intensity})"
+        )
+
+    def _box_probability(self) -> float:
+        sd = np.sqrt(np.diag(self.cov))
+        a = (self.lo - self.mean) / sd
+        b = (self.hi - self.mean) / sd
+        if self.diagonal:
+            # Phi(b) - Phi(a), computed on the side of the tail that keeps precision
+            upper = special.ndtr(b) - special.ndtr(a)
+            lower = special.ndtr(-a) - special.ndtr(-b)
+            return float(np.prod(np.where(a > 0, lower, upper)))
+        mvn = stats.multivariate_normal(mean=self.mean, cov=self.cov)
+        return float(mvn.cdf(self.hi, lower_limit=self.lo))
+
+    def pdf(self, x: ArrayLike) -> Array:
+        xa = self._states(x)
+        shp = (-1,) + (1,) * (xa.ndim - 1)
+        inside = np.all((xa >= self.lo.reshape(shp)) & (xa <= self.hi.reshape(shp)), axis=0)
+        return np.where(inside, self.intensity * self._density(xa), 0.0)
+
+    def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
+        N = self._count(N)
+        gen = as_generator(rng)
+        if self.diagonal and self.probability < 0.05:
+            sd = np.sqrt(np.diag(self.cov))
+            a = ((self.lo - self.mean) / sd)[:, None]
+            b = ((self.hi - self.mean) / sd)[:, None]
+            z = stats.truncnorm.rvs(a, b, size=(self.ndim, N), random_state=gen)
+            return self.mean[:, None] + sd[:, None] * z
+        out = np.empty((self.ndim, N))
+        got = 0
+        tries = 0
+        while got < N:
+            want = N - got
+            batch = int(min(max(1.2 * want / self.probability + 64, 1024), 1e7))
+            x = super().sample(batch, gen)
+            keep = np.all((x >= self.lo[:, None]) & (x <= self.hi[:, None]), axis=0)
+            x = x[:, keep][:, :want]
+            out[:, got : got + x.shape[1]] = x
+            got += x.shape[1]
+            tries += 1
+            if tries > 10_000:  # pragma: no cover - P(box) is checked positive above
+                raise RuntimeError("TruncatedGaussian.sample: rejection sampling stalled")
+        return out
+
+
+class Mixture(Supply):
+    """A weighted sum of supplies, ``phi_+ = sum_i w_i phi_i``; ``Phi_+ = sum_i w_i Phi_i``.
+
+    Parameters
+    ----------
+    components : sequence of Supply
+        All of one dimension.
+    weights : array_like, shape (len(components),), optional
+        Nonnegative, not all zero; ones when omitted.
+    """
+
+    def __init__(self, components: Sequence[Supply], weights: ArrayLike | None = None) -> None:
+        comps = list(components)
+        if not comps:
+            raise ValueError("`components` must hold at least one supply")
+        if not all(isinstance(c, Supply) for c in comps):
+            raise TypeError("`components` must all be Supply instances")
+        dims = {c.ndim for c in comps}
+        if len(dims) != 1:
+            raise ValueError(f"`components` must share one dimension, got {sorted(dims)}")
+        w = np.ones(len(comps)) if weights is None else np.asarray(weights, dtype=float)
+        if w.shape != (len(comps),):
+            raise ValueError(f"`weights` must have shape ({len(comps)},), got {w.shape}")
+        if np.any(w < 0) or not np.all(np.isfinite(w)) or not w.sum() > 0:
+            raise ValueError("`weights` must be finite, nonnegative and not all zero")
+        self.components = comps
+        self.weights = w
+        self.ndim = dims.pop()
+        rates = w * np.array([c.total for c in comps])
+        self.total = float(rates.sum())
+        self._p = rates / rates.sum()
+
+    def pdf(self, x: ArrayLike) -> Array:
+        xa = self._states(x)
+        parts = [w * c.pdf(xa) for w, c in zip(self.weights, self.components, strict=True)]
+        return np.asarray(sum(parts), dtype=float)
+
+    def _on_grid_raw(self, grid: Grid) -> Array:
+        parts = [
+            w * c._on_grid_raw(grid) for w, c in zip(self.weights, self.components, strict=True)
+        ]
+        return np.asarray(sum(parts), dtype=float)
+
+    def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
+        N = self._count(N)
+        gen = as_generator(rng)
+        counts = gen.multinomial(N, self._p)
+        parts = [c.sample(int(k), gen) for c, k in zip(self.components, counts, strict=True)]
+        x = np.concatenate(parts, axis=1)
+        return x[:, gen.permutation(N)]
+
+
+class SampleSupply(Supply):
+    """A supply given by samples: each of the ``S`` states carries rate ``total / S``.
+
+    ``sample`` resamples them with replacement. There is no density, so :meth:`pdf` raises
+    (the characteristics method needs one); :meth:`on_grid` deposits each sample's rate on
+    the ``2^n`` nodes of its cell with multilinear (cloud-in-cell) weights, divided by the
+    cell volume, so that ``sum(on_grid(g)) * g.cell_volume == total`` for samples inside.
+
+    Parameters
+    ----------
+    samples : array_like, shape (n, S)
+    total : float
+        ``Phi_+``.
+    """
+
+    def __init__(self, samples: ArrayLike, total: float = 1.0) -> None:
+        s = np.asarray(samples, dtype=float)
+        if s.ndim != 2 or s.shape[1] == 0:
+            raise ValueError(f"`samples` must have shape (n, S) with S >= 1, got {s.shape}")
+        if not np.all(np.isfinite(s)):
+            raise ValueError("`samples` must be finite")
+        self.samples = s
+        self.ndim = s.shape[0]
+        self.total = _intensity(total)
+
+    def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
+        N = self._count(N)
+        idx = as_generator(rng).integers(0, self.samples.shape[1], N)
+        return self.samples[:, idx]
+
+    def pdf(self, x: ArrayLike) -> Array:
+        raise TypeError(
+            "`supply` is a SampleSupply: it has no density; use on_grid() or a method that "
+            "only samples (KDE)"
+        )
+
+    def _on_grid_raw(self, grid: Grid) -> Array:
+        """Cloud-in-cell deposit of the samples' rates, without the mass check."""
+        n = self.ndim
+        S = self.samples.shape[1]
+        t = (self.samples - grid.lo[:, None]) / grid.spacing[:, None]
+        top = np.asarray(grid.shape)[:, None] - 1
+        inside = np.all((t >= 0) & (t <= top), axis=0)
+        t = t[:, inside]
+        i0 = np.minimum(np.floor(t).astype(np.intp), top - 1)
+        fr = t - i0
+        out = np.zeros(grid.size)
+        strides = np.asarray(grid.strides)[:, None]
+        for corner in range(1 << n):  # 2^n corners, vectorized over samples
+            bits = np.array([(corner >> k) & 1 for k in range(n)])[:, None]
+            w = np.prod(np.where(bits == 1, fr, 1.0 - fr), axis=0)
+            flat = np.sum((i0 + bits) * strides, axis=0)
+            np.add.at(out, flat, w)
+        return out.reshape(grid.shape) * (self.total / S / grid.cell_volume)
