@@ -166,8 +166,8 @@ class Grid:
             flat, pts, self.lo, self.spacing, np.asarray(self.shape, dtype=np.int64),
             np.asarray(self.strides, dtype=np.int64), out,
         )
-        out = out.reshape((v.shape[0],) + batch)
-        return out[0] if single else out
+        res: NDArray[np.float64] = out.reshape((v.shape[0],) + batch)
+        return res[0] if single else res
 
     def _states(self, x: ArrayLike, name: str) -> NDArray[np.float64]:
         xa = np.asarray(x, dtype=float)

@@ -1,0 +1,49 @@
+"""Grid geometry and multilinear interpolation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from densafe import Grid
+
+
+def test_axes_spacing_points():
+    g = Grid([-1, 0, 2], [1, 2, 3], (3, 5, 2))
+    np.testing.assert_allclose(g.spacing, [1.0, 0.5, 1.0])
+    np.testing.assert_allclose(g.axes[1], [0, 0.5, 1, 1.5, 2])
+    p = g.points()
+    assert p.shape == (3, 3, 5, 2)
+    np.testing.assert_allclose(p[:, 2, 1, 0], [1.0, 0.5, 2.0])
+    assert g.size == 30 and g.strides == (10, 2, 1)
+    assert g.cell_volume == pytest.approx(0.5)
+
+
+def test_interpolation_reproduces_multilinear_functions():
+    rng = np.random.default_rng(0)
+    g = Grid([-1, -2, 0], [1, 2, 1], (7, 9, 4))
+    p = g.points()
+    f = lambda x: 1 + 2 * x[0] - x[1] + 0.5 * x[2] + x[0] * x[1] * x[2]  # noqa: E731
+    q = rng.uniform(g.lo[:, None], g.hi[:, None], (3, 500))
+    np.testing.assert_allclose(g.interpolate(f(p), q), f(q), atol=1e-12)
+    # several fields at once, and an arbitrary batch shape
+    vals = np.stack([f(p), 2 * f(p)])
+    out = g.interpolate(vals, q.reshape(3, 20, 25))
+    assert out.shape == (2, 20, 25)
+    np.testing.assert_allclose(out[1], 2 * f(q).reshape(20, 25), atol=1e-12)
+
+
+def test_interpolation_clamps_and_flags_nan():
+    g = Grid([0.0], [1.0], (3,))
+    v = np.array([1.0, 2.0, 5.0])
+    out = g.interpolate(v, np.array([[-3.0, 0.25, 7.0, np.nan]]))
+    np.testing.assert_allclose(out[:3], [1.0, 1.5, 5.0])
+    assert np.isnan(out[3])
+
+
+def test_interpolation_validates_shapes():
+    g = Grid([0, 0], [1, 1], (3, 3))
+    with pytest.raises(ValueError, match="values"):
+        g.interpolate(np.zeros((4, 3)), np.zeros((2, 1)))
+    with pytest.raises(ValueError, match="x"):
+        g.interpolate(np.zeros((3, 3)), np.zeros((3, 1)))
