@@ -9,7 +9,8 @@ O(samples x support), never O(samples x grid).
 References
 ----------
 V. A. Epanechnikov, "Non-parametric estimation of a multivariate probability density",
-Theory Probab. Appl. 14 (1969). M. P. Wand and M. C. Jones, *Kernel Smoothing*, Chapman & Hall, 1995.
+Theory Probab. Appl. 14 (1969).
+M. P. Wand and M. C. Jones, *Kernel Smoothing*, Chapman & Hall, 1995.
 """
 
 from __future__ import annotations

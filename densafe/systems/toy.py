@@ -120,7 +120,8 @@ class ToyResult:
             )
         for (a, b), (l1, mx) in self.differences.items():
             lines.append(f"  {a} vs {b}: relative L1 {100 * l1:.3f}%, relative max {100 * mx:.3f}%")
-        lines.append(f"  wrote {self.npz_path}" + (f" and {self.png_path}" if self.png_path else ""))
+        png = f" and {self.png_path}" if self.png_path else ""
+        lines.append(f"  wrote {self.npz_path}{png}")
         lines.append(f"  total {self.seconds:.1f} s")
         return "\n".join(lines)
 

@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+from scipy import stats
+
+from densafe.grid import Grid
+from densafe.supply import Gaussian, Mixture, SampleSupply, TruncatedGaussian
+
+
+def test_truncated_gaussian_total_diagonal_exact():
+    mu = np.array([-1.85, 0, 0, 0])
+    cov = np.diag([0.25, 0.01, 1e-4, 4e-4])
+    lo = np.array([-1.9, -0.1, -0.01, -0.02])
+    hi = np.array([1.8, 0.1, 0.01, 0.02])
+    s = TruncatedGaussian(mu, cov, lo, hi, intensity=3.0)
+    sd = np.sqrt(np.diag(cov))
+    p = np.prod(stats.norm.cdf(hi, mu, sd) - stats.norm.cdf(lo, mu, sd))
+    assert s.total == pytest.approx(3.0 * p, rel=1e-12)
+    x = s.sample(20000, 0)
+    assert x.shape == (4, 20000)
+    assert np.all((x >= lo[:, None]) & (x <= hi[:, None]))
+
+
+def test_truncated_gaussian_full_cov_and_sampling_moments():
+    cov = np.array([[1.0, 0.6], [0.6, 2.0]])
+    s = TruncatedGaussian([0, 0], cov, [-1, -1], [1.5, 2])
+    mc = stats.multivariate_normal([0, 0], cov).rvs(400000, random_state=1)
+    p_mc = np.mean(np.all((mc >= [-1, -1]) & (mc <= [1.5, 2]), axis=1))
+    assert s.total == pytest.approx(p_mc, abs=4e-3)
+    x = s.sample(100000, 2)
+    inside = mc[np.all((mc >= [-1, -1]) & (mc <= [1.5, 2]), axis=1)]
+    np.testing.assert_allclose(x.mean(axis=1), inside.mean(axis=0), atol=0.02)
+
+
+def test_truncated_far_tail_uses_inverse_cdf():
+    s = TruncatedGaussian([0.0], [[1.0]], [5.0], [6.0])
+    assert s.total == pytest.approx(stats.norm.cdf(6) - stats.norm.cdf(5), rel=1e-10)
+    x = s.sample(1000, 0)
+    assert np.all((x >= 5) & (x <= 6))
+
+
+def test_pdf_integrates_to_total_on_grid():
+    g = Grid([-3, -3], [3, 3], (241, 241))
+    s = TruncatedGaussian([0.5, 0], np.diag([0.3, 0.5]), [-1, -1], [1, 2], intensity=2.0)
+    phi = s.on_grid(g)
+    assert phi.sum() * g.cell_volume == pytest.approx(s.total, rel=2e-2)
+    gauss = Gaussian([0, 0], 0.2)
+    assert gauss.on_grid(g).sum() * g.cell_volume == pytest.approx(1.0, rel=1e-6)
+
+
+def test_mixture_and_samples():
+    a = Gaussian([0.0], [[0.1]], intensity=2.0)
+    b = Gaussian([3.0], [[0.1]])
+    m = Mixture([a, b], weights=[1.0, 0.5])
+    assert m.total == pytest.approx(2.5)
+    x = m.sample(50000, 0)
+    assert np.mean(x[0] > 1.5) == pytest.approx(0.5 / 2.5, abs=0.01)
+    np.testing.assert_allclose(m.pdf(np.array([[0.0, 3.0]])), [2 * a.pdf([[0.0]])[0] / 2,
+                                                               0.5 * b.pdf([[3.0]])[0]])
+    g = Grid([-1.0], [1.0], (21,))
+    ss = SampleSupply(np.array([[0.03, 0.5, -0.77]]), total=3.0)
+    assert ss.on_grid(g).sum() * g.cell_volume == pytest.approx(3.0)
+    with pytest.raises(TypeError, match="supply"):
+        ss.pdf(np.zeros((1, 2)))
+
+
+def test_no_mass_inside_grid_raises():
+    g = Grid([-1, -1], [1, 1], (11, 11))
+    with pytest.raises(ValueError, match="supply"):
+        TruncatedGaussian([5, 5], np.eye(2), [4, 4], [6, 6]).on_grid(g)
+    with pytest.raises(ValueError, match="supply"):
+        SampleSupply(np.array([[5.0], [5.0]])).on_grid(g)
