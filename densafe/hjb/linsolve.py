@@ -20,6 +20,7 @@ Y. Saad, *Iterative Methods for Sparse Linear Systems*, 2nd ed., SIAM 2003 (ILU(
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numba
@@ -90,9 +91,9 @@ def _matvec(S, offs, x, out):  # type: ignore[no-untyped-def]
     for i in range(N):
         s = 0.0
         for a in range(K):
-            c = S[i, a]
-            if c != 0.0:
-                s += c * x[i + offs[a]]
+            j = i + offs[a]
+            if 0 <= j < N:  # out-of-range slots carry a zero coefficient
+                s += S[i, a] * x[j]
         out[i] = s
     return out
 
@@ -103,9 +104,9 @@ def _residual(S, offs, x, b, out):  # type: ignore[no-untyped-def]
     for i in range(N):
         s = b[i]
         for a in range(K):
-            c = S[i, a]
-            if c != 0.0:
-                s -= c * x[i + offs[a]]
+            j = i + offs[a]
+            if 0 <= j < N:
+                s -= S[i, a] * x[j]
         out[i] = s
     return out
 
@@ -133,23 +134,55 @@ def _ilu0_diagonal(S, offs, nd):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _ilu0_apply(S, offs, nd, D, r, x):  # type: ignore[no-untyped-def]
-    N, K = S.shape
+def _lower_solve(S, offs, nd, Dinv, z, y):  # type: ignore[no-untyped-def]
+    """``y = (D~ + L)^{-1} z``, L the strict lower part of the stencil, ``Dinv = 1 / D~``.
+
+    Multiplying by the stored inverse pivots keeps a division off the recurrence chain.
+    """
+    N = S.shape[0]
     for i in range(N):
-        s = r[i]
+        s = z[i]
         for a in range(nd):
-            c = S[i, a]
-            if c != 0.0:
-                s -= c * x[i + offs[a]]
-        x[i] = s / D[i]
+            j = i + offs[a]
+            if j >= 0:
+                s -= S[i, a] * y[j]
+        y[i] = s * Dinv[i]
+    return y
+
+
+@numba.njit(cache=True)
+def _upper_solve(S, offs, nd, Dinv, z, y):  # type: ignore[no-untyped-def]
+    """``y = (D~ + U)^{-1} z``, U the strict upper part of the stencil, ``Dinv = 1 / D~``."""
+    N, K = S.shape
     for i in range(N - 1, -1, -1):
-        s = 0.0
+        s = z[i]
         for a in range(nd + 1, K):
-            c = S[i, a]
-            if c != 0.0:
-                s += c * x[i + offs[a]]
-        x[i] -= s / D[i]
-    return x
+            j = i + offs[a]
+            if j < N:
+                s -= S[i, a] * y[j]
+        y[i] = s * Dinv[i]
+    return y
+
+
+@numba.njit(cache=True)
+def _eisenstat_apply(S, offs, nd, D, Dinv, v, t, y, out):  # type: ignore[no-untyped-def]
+    """``out = D~ (D~ + L)^{-1} A (D~ + U)^{-1} v`` for ``A = L + diag + U``, in two sweeps.
+
+    Eisenstat's trick: with ``A = (D~ + L) + (D~ + U) + (diag - 2 D~)`` and
+    ``t = (D~ + U)^{-1} v``, the product is ``D~ t + D~ (D~ + L)^{-1} (v + (diag - 2 D~) t)``:
+    the cost of one matrix-vector product for the ILU(0)-preconditioned operator.
+    """
+    N, K = S.shape
+    _upper_solve(S, offs, nd, Dinv, v, t)
+    for i in range(N):
+        s = v[i] + (S[i, nd] - 2.0 * D[i]) * t[i]
+        for a in range(nd):
+            j = i + offs[a]
+            if j >= 0:
+                s -= S[i, a] * y[j]
+        y[i] = s * Dinv[i]
+        out[i] = D[i] * t[i] + s
+    return out
 
 
 @numba.njit(cache=True)
@@ -210,7 +243,7 @@ class StencilSystem:
         if self.S.shape != (int(np.prod(self.shape)), 2 * self.nd + 1):
             raise ValueError(f"`S` must have shape (prod(shape), 2n+1), got {self.S.shape}")
         self._ilu_diag: Array | None = None
-        self._diag = np.ascontiguousarray(self.S[:, self.nd])
+        self.diagonal = np.ascontiguousarray(self.S[:, self.nd])
 
     @property
     def size(self) -> int:
@@ -229,14 +262,6 @@ class StencilSystem:
     def setup(self, preconditioner: str) -> None:
         if preconditioner == "ilu0" and self._ilu_diag is None:
             self._ilu_diag = _ilu0_diagonal(self.S, self.offsets, self.nd)
-
-    def precondition(self, preconditioner: str, r: Array) -> Array:
-        if preconditioner == "jacobi":
-            return r / self._diag
-        if self._ilu_diag is None:
-            self.setup("ilu0")
-        assert self._ilu_diag is not None
-        return _ilu0_apply(self.S, self.offsets, self.nd, self._ilu_diag, r, np.empty_like(r))
 
 
 def _stencil_to_csr(S: Array, offs: NDArray[np.int64]) -> sp.csr_matrix:
@@ -288,25 +313,106 @@ def solve_linear(
     t0 = time.perf_counter()
     system.setup(st.preconditioner)
     t1 = time.perf_counter()
-    x, its, hist = _bicgstab(system, b, x0, tol, st.maxiter, st.preconditioner)
+    if st.preconditioner == "ilu0":
+        x, its, hist = _solve_eisenstat(system, b, x0, tol, st.maxiter)
+    else:
+        x, its, hist = _solve_jacobi(system, b, x0, tol, st.maxiter)
     t2 = time.perf_counter()
-    res = hist[-1]
+    rt = system.residual(x, b)
+    res = float(np.sqrt(_dot(rt, rt))) / bnorm if bnorm > 0 else 0.0
     return x, LinearSolveInfo(
         f"bicgstab+{st.preconditioner}", its, res, res <= tol, t1 - t0, t2 - t1, hist
     )
 
 
-def _bicgstab(
-    system: StencilSystem, b: Array, x0: Array | None, rtol: float, maxiter: int, prec: str
+def _solve_jacobi(
+    system: StencilSystem, b: Array, x0: Array | None, rtol: float, maxiter: int
 ) -> tuple[Array, int, list[float]]:
-    """Right-preconditioned BiCGSTAB (van der Vorst 1992), residual measured unpreconditioned."""
+    """BiCGSTAB on ``A D^{-1} y = b``, ``x = D^{-1} y``: its residual is the true one."""
+    d = system.diagonal
+    tmp = np.empty_like(b)
+
+    def op(v: Array) -> Array:
+        np.divide(v, d, out=tmp)
+        return system.matvec(tmp)
+
+    y0 = None if x0 is None else np.asarray(x0, dtype=float) * d
+    y, its, hist = _bicgstab(op, b, y0, rtol, maxiter)
+    return y / d, its, hist
+
+
+def _solve_eisenstat(
+    system: StencilSystem, b: Array, x0: Array | None, rtol: float, maxiter: int
+) -> tuple[Array, int, list[float]]:
+    """BiCGSTAB on the split ILU(0)-preconditioned system, applied by Eisenstat's trick.
+
+    Solves ``D~ (D~+L)^{-1} A (D~+U)^{-1} y = D~ (D~+L)^{-1} b`` and returns
+    ``x = (D~+U)^{-1} y``. The Krylov residual is that of the transformed system, so the
+    true residual is checked at the end and the iteration resumed with a tighter target
+    until ``||b - A x|| <= rtol ||b||``.
+    """
+    S, offs, nd = system.S, system.offsets, system.nd
+    D = system._ilu_diag
+    assert D is not None
+    Dinv = 1.0 / D
+    t = np.empty_like(b)
+    yb = np.empty_like(b)
+
+    def op(v: Array) -> Array:
+        return _eisenstat_apply(S, offs, nd, D, Dinv, v, t, yb, np.empty_like(v))
+
+    bhat = D * _lower_solve(S, offs, nd, Dinv, b, np.empty_like(b))
+    y = None if x0 is None else _upper_part(S, offs, nd, D, np.asarray(x0, dtype=float))
+    bnorm = float(np.sqrt(_dot(b, b)))
+    bhnorm = float(np.sqrt(_dot(bhat, bhat)))
+    target = rtol * bhnorm / bnorm if bnorm > 0 else rtol
+    its_total = 0
+    hist: list[float] = []
+    x = np.zeros_like(b)
+    for _ in range(8):
+        y, its, h = _bicgstab(op, bhat, y, target, maxiter - its_total)
+        its_total += its
+        hist.extend(h)
+        x = _upper_solve(S, offs, nd, Dinv, y, np.empty_like(y))
+        r = system.residual(x, b)
+        true = float(np.sqrt(_dot(r, r))) / bnorm if bnorm > 0 else 0.0
+        if true <= rtol or its_total >= maxiter:
+            break
+        last = max(h[-1], 1e-300)
+        target = 0.5 * last * rtol / true  # the transformed residual needed, with a margin
+    return x, its_total, hist
+
+
+@numba.njit(cache=True)
+def _upper_part(S, offs, nd, D, x):  # type: ignore[no-untyped-def]
+    """``(D~ + U) x``: the transformed unknown of a warm start."""
+    N, K = S.shape
+    out = np.empty_like(x)
+    for i in range(N):
+        s = D[i] * x[i]
+        for a in range(nd + 1, K):
+            j = i + offs[a]
+            if j < N:
+                s += S[i, a] * x[j]
+        out[i] = s
+    return out
+
+
+def _bicgstab(
+    op: Callable[[Array], Array], b: Array, x0: Array | None, rtol: float, maxiter: int
+) -> tuple[Array, int, list[float]]:
+    """Unpreconditioned BiCGSTAB (van der Vorst 1992) on ``op(x) = b``.
+
+    Vector work runs in small numba kernels: BLAS threads that spin between calls starve
+    the main thread on a busy two-core machine.
+    """
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
         return np.zeros_like(b), 0, [0.0]
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=float)
-    r = system.residual(x, b)
+    r = b - op(x) if x0 is not None else b.copy()
     hist = [float(np.sqrt(_dot(r, r))) / bnorm]
-    if hist[-1] <= rtol:
+    if hist[-1] <= rtol or maxiter <= 0:
         return x, 0, hist
     rhat = r.copy()
     rho = alpha = omega = 1.0
@@ -318,7 +424,7 @@ def _bicgstab(
         its += 1
         rho_new = _dot(rhat, r)
         if rho_new == 0.0:  # breakdown: restart from the current iterate
-            r = system.residual(x, b)
+            r = b - op(x)
             rhat = r.copy()
             rho_new = _dot(rhat, r)
             p[:] = 0.0
@@ -327,25 +433,20 @@ def _bicgstab(
         beta = (rho_new / rho) * (alpha / omega)
         rho = rho_new
         _p_update(p, r, v, beta, omega)
-        phat = system.precondition(prec, p)
-        v = system.matvec(phat)
+        v = op(p)
         alpha = rho / _dot(rhat, v)
         _axpy_to(s, r, alpha, v)
         snorm = np.sqrt(_dot(s, s)) / bnorm
         if snorm <= rtol:
-            x += alpha * phat
+            x += alpha * p
             hist.append(snorm)
             break
-        shat = system.precondition(prec, s)
-        t = system.matvec(shat)
+        t = op(s)
         tt = _dot(t, t)
         omega = _dot(t, s) / tt if tt > 0 else 0.0
-        _x_update(x, alpha, phat, omega, shat)
+        _x_update(x, alpha, p, omega, s)
         _axpy_to(r, s, omega, t)
         hist.append(np.sqrt(_dot(r, r)) / bnorm)
         if hist[-1] <= rtol or omega == 0.0:
             break
-    # report the true residual, not the recurrence
-    rt = system.residual(x, b)
-    hist[-1] = float(np.sqrt(_dot(rt, rt))) / bnorm
     return x, its, hist
