@@ -1,0 +1,124 @@
+"""Speed of the dual's two hot paths (issue 3 targets), with naive baselines.
+
+    .venv/bin/python benchmarks/density.py [--repeats 3]
+
+1. rollout: 10^4 Segway trajectories x 2500 RK4 steps (t_s = 4 ms) under a grid policy
+   (21 x 21 x 21 x 16 table, multilinear). Target <= 5 s. Baseline: a Python loop over
+   trajectories (same RK4, same policy), timed on a few and scaled.
+2. KDE: 10^7 weighted samples onto the 148176-node Segway grid, h = 1.5 spacings.
+   Target <= 2 s. Baseline: loop-free numpy (per-axis weights, ``np.add.at`` over the
+   support offsets), timed on 10^6 samples and scaled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numba
+import numpy as np
+
+from densafe.density import closed_loop, kde_on_grid, rollout
+from densafe.grid import Grid
+from densafe.policy import GridPolicy
+
+GRID = Grid([-2.5, -1.5, -0.4, -2.0], [2.5, 2.5, 0.4, 2.0], (21, 21, 21, 16))
+
+
+def segway_F():  # type: ignore[no-untyped-def]
+    try:
+        from densafe.systems.segway import segway_rhs
+
+        return segway_rhs, "densafe.systems.segway.segway_rhs"
+    except ImportError:  # eq. (24) inline
+        M, m, l, r, J, g = 7.912, 44.798, 0.16845, 0.195, 3.836, 9.81
+
+        def F(x, u):  # type: ignore[no-untyped-def]
+            u = u[0]
+            a, b, c = M + m, m * l * np.cos(x[2]), m * l * l + J
+            det = a * c - b * b
+            h1, h2 = u / r, m * l * g * x[2] - u
+            return np.stack([x[1], (c * h1 - b * h2) / det, x[3], (a * h2 - b * h1) / det])
+
+        return F, "inline eq. (24)"
+
+
+def policy() -> GridPolicy:
+    X = GRID.points()
+    K = np.array([2.0, 6.0, 60.0, 8.0])  # a stabilizing-looking state feedback, tabulated
+    u = np.clip((K[:, None, None, None, None] * X).sum(axis=0), -20, 20)
+    return GridPolicy(GRID, u[None])
+
+
+def med(f, repeats):  # type: ignore[no-untyped-def]
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    F, src = segway_F()
+    pol = policy()
+    f = closed_loop(F, pol)
+    rng = np.random.default_rng(0)
+    N, M, t_s = 10_000, 2500, 0.004
+    x0 = np.stack([rng.uniform(-2, 1.5, N), rng.normal(0, 0.1, N),
+                   rng.normal(0, 0.01, N), rng.normal(0, 0.02, N)])
+    rollout(f, x0[:, :10], t_s=t_s, n_steps=3)  # compile
+    t_roll = med(lambda: rollout(f, x0, t_s=t_s, n_steps=M, record_every=10), args.repeats)
+
+    def naive_one(x):  # type: ignore[no-untyped-def]
+        for _ in range(M):
+            k1 = f(x)
+            k2 = f(x + 0.5 * t_s * k1)
+            k3 = f(x + 0.5 * t_s * k2)
+            k4 = f(x + t_s * k3)
+            x = x + t_s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    nb = 4
+    t_naive_roll = med(lambda: [naive_one(x0[:, i:i + 1]) for i in range(nb)], 1) * N / nb
+
+    S = 10**7
+    s = GRID.lo[:, None] + (GRID.hi - GRID.lo)[:, None] * rng.random((4, S))
+    w = np.full(S, 1.0 / S)
+    h = 1.5 * GRID.spacing
+    kde_on_grid(GRID, s[:, :100], w[:100], h)  # compile
+    t_kde = med(lambda: kde_on_grid(GRID, s, w, h), args.repeats)
+
+    def naive_kde(s, w):  # type: ignore[no-untyped-def]
+        out = np.zeros(GRID.size)
+        base = [np.ceil((s[k] - h[k] - GRID.lo[k]) / GRID.spacing[k]).astype(int)
+                for k in range(4)]
+        for o in np.ndindex(3, 3, 3, 3):  # the 81 support offsets (loop-free over samples)
+            wt = w.copy()
+            flat = np.zeros(s.shape[1], dtype=np.int64)
+            ok = np.ones(s.shape[1], bool)
+            for k in range(4):
+                i = base[k] + o[k]
+                ok &= (i >= 0) & (i < GRID.shape[k])
+                d = (GRID.lo[k] + i * GRID.spacing[k] - s[k]) / h[k]
+                wt *= np.maximum(0.75 / h[k] * (1 - d * d), 0)
+                flat += np.clip(i, 0, GRID.shape[k] - 1) * GRID.strides[k]
+            np.add.at(out, flat[ok], wt[ok])
+        return out
+
+    Sb = 10**6
+    t_naive_kde = med(lambda: naive_kde(s[:, :Sb], w[:Sb]), 1) * S / Sb
+    print(f"numba threads: {numba.get_num_threads()}; Segway model: {src}; repeats {args.repeats}")
+    print(f"{'case':58s} {'median s':>9s} {'target':>7s} {'naive s':>9s} {'speed-up':>8s}")
+    print(f"{'rollout 1e4 traj x 2500 RK4 steps, grid policy':58s} {t_roll:9.2f} {5.0:7.1f} "
+          f"{t_naive_roll:9.1f} {t_naive_roll / t_roll:8.1f}")
+    print(f"{'KDE 1e7 samples -> 148176 nodes, h = 1.5 dx':58s} {t_kde:9.2f} {2.0:7.1f} "
+          f"{t_naive_kde:9.1f} {t_naive_kde / t_kde:8.1f}")
+
+
+if __name__ == "__main__":
+    main()
