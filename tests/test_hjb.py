@@ -289,3 +289,24 @@ def test_bad_input_names_the_argument(over, name):
 def test_bad_grid(args, name):
     with pytest.raises(ValueError, match=name):
         Grid(*args)
+
+
+def test_stencil_transpose_matches_csr_transpose():
+    from densafe.hjb.linsolve import StencilSystem
+    from densafe.hjb.operator import UpwindStencil
+
+    grid = Grid([-1, 0, 0], [1, 3, 1], (4, 5, 3))
+    drift = np.random.default_rng(3).standard_normal((3,) + grid.shape)
+    st_ = UpwindStencil(grid)
+    S = -st_.slot_values(drift)
+    S[:, 3] += 0.3
+    sysm = StencilSystem(S, grid.shape)
+    M = system_matrix(grid, drift, 0.3).toarray()
+    np.testing.assert_allclose(sysm.to_csr().toarray(), M, atol=1e-14)
+    np.testing.assert_allclose(sysm.transpose().to_csr().toarray(), M.T, atol=1e-14)
+    b = np.random.default_rng(4).standard_normal(grid.size)
+    from densafe.hjb import solve_linear
+
+    x, info = solve_linear(sysm.transpose(), b, settings=LinearSolverSettings(rtol=1e-12))
+    assert info.converged
+    np.testing.assert_allclose(M.T @ x, b, atol=1e-9)

@@ -258,6 +258,23 @@ class StencilSystem:
     def to_csr(self) -> sp.csr_matrix:
         return _stencil_to_csr(self.S, self.offsets)
 
+    def transpose(self) -> StencilSystem:
+        """The transposed system, again in stencil form (the discrete adjoint's matrix).
+
+        Entry ``(i, i + o_a)`` is ``S[i, a]``; in the transpose it sits in row ``i + o_a`` at
+        the mirror offset ``-o_a``.
+        """
+        N, K = self.S.shape
+        T = np.zeros_like(self.S)
+        for a in range(K):
+            off = int(self.offsets[a])
+            b = K - 1 - a
+            if off >= 0:
+                T[off:, b] = self.S[: N - off, a]
+            else:
+                T[: N + off, b] = self.S[-off:, a]
+        return StencilSystem(T, self.shape)
+
     # ---------------------------------------------------------------- preconditioners
     def setup(self, preconditioner: str) -> None:
         if preconditioner == "ilu0" and self._ilu_diag is None:
