@@ -416,7 +416,8 @@ class SegwayScenario:
 
     @cached_property
     def obstacle(self) -> Obstacle:
-        return Obstacle(center=self.danger.obstacle_center, radius=self.danger.obstacle_radius)
+        c = self.danger.obstacle_center
+        return Obstacle(center=(c[0], c[1]), radius=self.danger.obstacle_radius)
 
     def grid(self) -> Grid:
         """The HJB grid of ``[grid]``."""
