@@ -179,15 +179,17 @@ class Grid:
         return xa
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _interp_kernel(values, pts, lo, dx, shape, strides, out):  # type: ignore[no-untyped-def]
+    # serial on purpose: the batches here are small to medium, and a threaded kernel that
+    # waits for busy cores costs far more than it saves on a shared two-core machine
     n = pts.shape[0]
     nq = pts.shape[1]
     nc = values.shape[0]
     ncorner = 1 << n
-    for q in numba.prange(nq):
+    frac = np.empty(n)
+    for q in range(nq):
         base = 0
-        frac = np.empty(n)
         bad = False
         for k in range(n):
             t = (pts[k, q] - lo[k]) / dx[k]
