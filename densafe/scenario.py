@@ -51,6 +51,7 @@ __all__ = [
     "SegwayScenario",
     "load_scenario",
     "default_scenario_path",
+    "tip_in_obstacle_probability",
 ]
 
 Array = NDArray[np.float64]
@@ -481,34 +482,9 @@ class SegwayScenario:
     def x0_obstacle_probability(self) -> float:
         """Probability under the normalized ``phi_+`` that an initial tip is in the obstacle.
 
-        The tip depends on ``(s, theta)`` only; at a fixed pitch the tips of all ``s`` lie on
-        a horizontal line that cuts the disc in a chord, i.e. an interval of ``s``. The
-        probability is the truncated-normal ``s`` mass of that interval, averaged over the
-        truncated-normal ``theta`` of ``X0`` (trapezoid rule, 201 pitches, ends included).
+        See :func:`tip_in_obstacle_probability`.
         """
-        from scipy import stats
-
-        sc = self.supply_config
-        p = self.params
-        sd = np.sqrt(np.asarray(sc.Sigma))
-
-        def tn(k: int) -> Any:
-            a = (sc.X0_lo[k] - sc.mu[k]) / sd[k]
-            b = (sc.X0_hi[k] - sc.mu[k]) / sd[k]
-            return stats.truncnorm(a, b, loc=sc.mu[k], scale=sd[k])
-
-        th = np.linspace(sc.X0_lo[2], sc.X0_hi[2], _N_THETA_CHECK)
-        w = tn(2).pdf(th)
-        w = w / np.trapezoid(w, th)
-        z0 = pole_tip(np.stack([np.zeros_like(th), np.zeros_like(th), th, np.zeros_like(th)]), p)
-        cx, cy = self.danger.obstacle_center
-        h2 = self.danger.obstacle_radius**2 - (z0[1] - cy) ** 2
-        half = np.sqrt(np.maximum(h2, 0.0))
-        s1 = np.clip(cx - half - z0[0], sc.X0_lo[0], sc.X0_hi[0])
-        s2 = np.clip(cx + half - z0[0], sc.X0_lo[0], sc.X0_hi[0])
-        ps = tn(0)
-        mass = np.where(h2 > 0, ps.cdf(s2) - ps.cdf(s1), 0.0)
-        return float(np.trapezoid(w * mass, th))
+        return tip_in_obstacle_probability(self.supply_config, self.danger, self.params)
 
     # ------------------------------------------------------------------ export
     def to_json_dict(self) -> dict[str, Any]:
@@ -526,6 +502,40 @@ class SegwayScenario:
             "grid_lo": list(self.grid_config.lo), "grid_hi": list(self.grid_config.hi),
             "grid_shape": list(self.grid_config.shape), "source": self.source,
         }
+
+
+def tip_in_obstacle_probability(
+    supply: SupplyConfig, danger: DangerConfig, params: SegwayParams
+) -> float:
+    """Probability under the normalized ``phi_+`` that an initial pole tip is in the obstacle.
+
+    The tip depends on ``(s, theta)`` only; at a fixed pitch the tips of all ``s`` lie on
+    a horizontal line that cuts the disc in a chord, i.e. an interval of ``s``. The
+    probability is the truncated-normal ``s`` mass of that interval, averaged over the
+    truncated-normal ``theta`` of ``X0`` (trapezoid rule, 201 pitches, ends included).
+    """
+    from scipy import stats
+
+    sc = supply
+    sd = np.sqrt(np.asarray(sc.Sigma))
+
+    def tn(k: int) -> Any:
+        a = (sc.X0_lo[k] - sc.mu[k]) / sd[k]
+        b = (sc.X0_hi[k] - sc.mu[k]) / sd[k]
+        return stats.truncnorm(a, b, loc=sc.mu[k], scale=sd[k])
+
+    th = np.linspace(sc.X0_lo[2], sc.X0_hi[2], _N_THETA_CHECK)
+    w = tn(2).pdf(th)
+    w = w / np.trapezoid(w, th)
+    z0 = pole_tip(np.stack([np.zeros_like(th), np.zeros_like(th), th, np.zeros_like(th)]), params)
+    cx, cy = danger.obstacle_center
+    h2 = danger.obstacle_radius**2 - (z0[1] - cy) ** 2
+    half = np.sqrt(np.maximum(h2, 0.0))
+    s1 = np.clip(cx - half - z0[0], sc.X0_lo[0], sc.X0_hi[0])
+    s2 = np.clip(cx + half - z0[0], sc.X0_lo[0], sc.X0_hi[0])
+    ps = tn(0)
+    mass = np.where(h2 > 0, ps.cdf(s2) - ps.cdf(s1), 0.0)
+    return float(np.trapezoid(w * mass, th))
 
 
 def default_scenario_path() -> Path:
