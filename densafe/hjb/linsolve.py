@@ -3,22 +3,53 @@
 The matrix is kept in *stencil form*: a table ``S`` of shape ``(N, 2n+1)`` whose columns
 are the coefficients of the neighbours at ``offsets`` (see
 :class:`densafe.hjb.operator.UpwindStencil`); a missing neighbour has coefficient 0.
-All kernels below walk that table directly, with no CSR index arrays.
+All kernels below walk that table (or tables derived from it) directly, with no CSR
+index arrays.
 
 Methods (``LinearSolverSettings.method``):
 
 ``"bicgstab"`` (default)
-    BiCGSTAB preconditioned by the stencil ILU(0) (``"ilu0"``, default) or Jacobi.
+    BiCGSTAB (van der Vorst 1992) on the split-preconditioned system, preconditioned by
+    the stencil ILU(0) (``"ilu0"``, default) or by Jacobi (``"jacobi"``).
+
+    ILU(0) is applied by Eisenstat's trick (Eisenstat 1981): one application of the
+    preconditioned operator costs two triangular sweeps and no separate matrix-vector
+    product. The factors are kept in unit-triangular form ``(I + D~^{-1} L)`` and
+    ``(I + D~^{-1} U)``, so each sweep is a single fused multiply-add chain along the
+    grid's last axis.
+
+    The quality of ILU(0) for this non-symmetric, advection-dominated M-matrix depends
+    on the node ordering. Axis permutations of a lexicographic ordering leave ILU(0) of a
+    (2n+1)-point stencil unchanged, but axis *reflections* do not (on the Segway grid the
+    iteration count varies from 18 to 33 over the 16 reflections). With
+    ``ordering="auto"`` (default) the reflection is chosen by a cheap estimate of the fill
+    that ILU(0) drops: for each pair of neighbour slots ``(a, c)`` the sampled sum
+    ``W[a, c] = sum_i |S[i, a]| |S[k, c]| / (S[k, k] S[i, i])`` (``k`` the slot-``a``
+    neighbour of ``i``) is the weight of the fill entry ``(i, k + o_c)`` that a lower
+    slot ``a`` and an upper slot ``c`` create; the reflection minimising the sum of
+    ``W`` over (lower, upper) pairs is used. This is a first-order (pivots replaced by
+    diagonals) estimate of ``||L D~^{-1} U - (that product restricted to the pattern)||``,
+    the ILU(0) error matrix (Saad 2003, sec. 10.3).
 ``"direct"``
     SciPy's sparse LU (SuperLU), for small grids.
 
+Whatever the preconditioner, convergence is judged on the TRUE relative residual
+``||b - M x|| / ||b||``: the Krylov iteration is resumed with a tighter target until it
+is reached or ``maxiter`` is spent.
+
 References
 ----------
-Y. Saad, *Iterative Methods for Sparse Linear Systems*, 2nd ed., SIAM 2003 (ILU(0), BiCGSTAB).
+Y. Saad, *Iterative Methods for Sparse Linear Systems*, 2nd ed., SIAM 2003 (ILU(0),
+BiCGSTAB, sec. 10.3 on the ILU error matrix).
+H. A. van der Vorst, Bi-CGSTAB: a fast and smoothly converging variant of Bi-CG for the
+solution of nonsymmetric linear systems, SIAM J. Sci. Stat. Comput. 13 (1992) 631-644.
+S. C. Eisenstat, Efficient implementation of a class of preconditioned conjugate gradient
+methods, SIAM J. Sci. Stat. Comput. 2 (1981) 1-4.
 """
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,6 +66,9 @@ Array = NDArray[np.float64]
 
 METHODS = ("bicgstab", "direct")
 PRECONDITIONERS = ("ilu0", "jacobi")
+ORDERINGS = ("auto", "natural")
+_FILL_SAMPLES = 40000  # rows sampled by the reflection estimate
+_FM = {"contract"}  # fastmath: allow fused multiply-add only (no reassociation)
 
 
 @dataclass(frozen=True)
@@ -50,13 +84,18 @@ class LinearSolverSettings:
     rtol : float
         Relative residual ``||b - M V|| / ||b||`` to reach (default 1e-8).
     maxiter : int
-        Krylov iteration cap.
+        Krylov iteration cap (BiCGSTAB iterations, two operator applications each).
+    ordering : {"auto", "natural"}
+        Node ordering of ILU(0): ``"natural"`` is the grid's lexicographic order,
+        ``"auto"`` (default) the axis reflection of it with the least estimated dropped
+        fill (see the module docstring).
     """
 
     method: str = "bicgstab"
     preconditioner: str = "ilu0"
     rtol: float = 1e-8
     maxiter: int = 2000
+    ordering: str = "auto"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -65,6 +104,8 @@ class LinearSolverSettings:
             raise ValueError(
                 f"`preconditioner` must be one of {PRECONDITIONERS}, got {self.preconditioner!r}"
             )
+        if self.ordering not in ORDERINGS:
+            raise ValueError(f"`ordering` must be one of {ORDERINGS}, got {self.ordering!r}")
         if not 0 < self.rtol < 1:
             raise ValueError(f"`rtol` must lie in (0, 1), got {self.rtol}")
         if self.maxiter < 1:
@@ -112,77 +153,180 @@ def _residual(S, offs, x, b, out):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _ilu0_diagonal(S, offs, nd):  # type: ignore[no-untyped-def]
-    """Pivots of ILU(0) for a (2n+1)-point stencil.
+def _ilu0_tables(S, perm, cols, offs, nd):  # type: ignore[no-untyped-def]
+    """Unit-triangular ILU(0) factors of a (2n+1)-point stencil, in one sweep.
 
     For such a stencil the fill of ILU(0) never lands inside the pattern except on the
-    diagonal, so L and U keep A's off-diagonals and only the pivots change.
+    diagonal, so L and U keep A's off-diagonals and only the pivots ``D~`` change:
+    ``D~_i = a_ii - sum_{lower k} a_ik a_ki / D~_k``. Returns ``Lh = D~^{-1} L`` and
+    ``Uh = D~^{-1} U`` as ``(N, n)`` tables (column ``a`` pairs with stride ``s_a``,
+    ``s_0 > ... > s_{n-1}``), ``c = diag(A) / D~ - 2`` and ``1 / D~``.
+
+    Row ``i`` of the reordered system is row ``perm[i]`` of ``S`` with its slots
+    permuted by ``cols`` (an axis reflection; see :func:`_reflection_maps`).
     """
     N, K = S.shape
-    D = S[:, nd].copy()
+    D = np.empty(N)
+    dinv = np.empty(N)
+    c = np.empty(N)
+    Lh = np.empty((N, nd))
+    Uh = np.empty((N, nd))
     for i in range(N):
+        pi = perm[i]
         acc = 0.0
         for a in range(nd):
-            lower = S[i, a]
-            if lower == 0.0:
-                continue
-            k = i + offs[a]
-            upper = S[k, K - 1 - a]  # entry (k, i): the mirror slot of row k
-            acc += lower * upper / D[k]
-        D[i] = S[i, nd] - acc
-    return D
+            lower = S[pi, cols[a]]
+            Lh[i, a] = lower
+            Uh[i, a] = S[pi, cols[K - 1 - a]]
+            if lower != 0.0:
+                k = i + offs[a]
+                acc += lower * Uh[k, a]  # a_ik a_ki / D~_k: row k is already scaled
+        diag = S[pi, nd]
+        d = diag - acc
+        D[i] = d
+        di = 1.0 / d
+        dinv[i] = di
+        c[i] = diag * di - 2.0
+        for a in range(nd):
+            Lh[i, a] *= di
+            Uh[i, a] *= di
+    return D, dinv, c, Lh, Uh
 
 
-@numba.njit(cache=True)
-def _lower_solve(S, offs, nd, Dinv, z, y):  # type: ignore[no-untyped-def]
-    """``y = (D~ + L)^{-1} z``, L the strict lower part of the stencil, ``Dinv = 1 / D~``.
-
-    Multiplying by the stored inverse pivots keeps a division off the recurrence chain.
-    """
-    N = S.shape[0]
+@numba.njit(cache=True, fastmath=_FM)
+def _unit_lower(Lh, st, z, y):  # type: ignore[no-untyped-def]
+    """``y = (I + Lh)^{-1} z``: forward sweep; the stride-1 term is the only carried chain."""
+    N, nd = Lh.shape
+    last = nd - 1
+    prev = 0.0
     for i in range(N):
         s = z[i]
-        for a in range(nd):
-            j = i + offs[a]
+        for a in range(last):
+            j = i - st[a]
             if j >= 0:
-                s -= S[i, a] * y[j]
-        y[i] = s * Dinv[i]
+                s -= Lh[i, a] * y[j]
+        prev = s - Lh[i, last] * prev  # Lh[i, last] == 0 at a line's start
+        y[i] = prev
     return y
 
 
-@numba.njit(cache=True)
-def _upper_solve(S, offs, nd, Dinv, z, y):  # type: ignore[no-untyped-def]
-    """``y = (D~ + U)^{-1} z``, U the strict upper part of the stencil, ``Dinv = 1 / D~``."""
-    N, K = S.shape
+@numba.njit(cache=True, fastmath=_FM)
+def _unit_upper(Uh, st, z, y):  # type: ignore[no-untyped-def]
+    """``y = (I + Uh)^{-1} z``: backward sweep."""
+    N, nd = Uh.shape
+    last = nd - 1
+    prev = 0.0
     for i in range(N - 1, -1, -1):
         s = z[i]
-        for a in range(nd + 1, K):
-            j = i + offs[a]
+        for a in range(last):
+            j = i + st[a]
             if j < N:
-                s -= S[i, a] * y[j]
-        y[i] = s * Dinv[i]
+                s -= Uh[i, a] * y[j]
+        prev = s - Uh[i, last] * prev
+        y[i] = prev
     return y
 
 
-@numba.njit(cache=True)
-def _eisenstat_apply(S, offs, nd, D, Dinv, v, t, y, out):  # type: ignore[no-untyped-def]
-    """``out = D~ (D~ + L)^{-1} A (D~ + U)^{-1} v`` for ``A = L + diag + U``, in two sweeps.
-
-    Eisenstat's trick: with ``A = (D~ + L) + (D~ + U) + (diag - 2 D~)`` and
-    ``t = (D~ + U)^{-1} v``, the product is ``D~ t + D~ (D~ + L)^{-1} (v + (diag - 2 D~) t)``:
-    the cost of one matrix-vector product for the ILU(0)-preconditioned operator.
-    """
-    N, K = S.shape
-    _upper_solve(S, offs, nd, Dinv, v, t)
+@numba.njit(cache=True, fastmath=_FM)
+def _unit_upper_times(Uh, st, x, out):  # type: ignore[no-untyped-def]
+    """``out = (I + Uh) x``: the transformed unknown of a warm start."""
+    N, nd = Uh.shape
     for i in range(N):
-        s = v[i] + (S[i, nd] - 2.0 * D[i]) * t[i]
+        s = x[i]
         for a in range(nd):
-            j = i + offs[a]
-            if j >= 0:
-                s -= S[i, a] * y[j]
-        y[i] = s * Dinv[i]
-        out[i] = D[i] * t[i] + s
+            j = i + st[a]
+            if j < N:
+                s += Uh[i, a] * x[j]
+        out[i] = s
     return out
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _eisenstat(Lh, Uh, st, c, v, t, y, out):  # type: ignore[no-untyped-def]
+    """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` in two sweeps (Eisenstat's trick).
+
+    With ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c)``, ``c = diag(A)/D~ - 2``, and
+    ``t = (I + Uh)^{-1} v`` the product is ``t + (I + Lh)^{-1} (v + c t)``. Returns
+    ``(out, rhat . out)`` with ``rhat`` passed as ``y[:0]``-free argument ``t`` is reused.
+    Interior rows skip the bounds tests; the stride-1 neighbour is kept in a register.
+    """
+    N, nd = Lh.shape
+    last = nd - 1
+    s0 = st[0]
+    lo = N - s0 if N > s0 else 0
+    prev = 0.0
+    for i in range(N - 1, lo - 1, -1):
+        s = v[i]
+        for a in range(last):
+            j = i + st[a]
+            if j < N:
+                s -= Uh[i, a] * t[j]
+        prev = s - Uh[i, last] * prev
+        t[i] = prev
+    for i in range(lo - 1, -1, -1):
+        s = v[i]
+        for a in range(last):
+            s -= Uh[i, a] * t[i + st[a]]
+        prev = s - Uh[i, last] * prev
+        t[i] = prev
+    m = s0 if s0 < N else N
+    prev = 0.0
+    for i in range(m):
+        ti = t[i]
+        s = v[i] + c[i] * ti
+        for a in range(last):
+            j = i - st[a]
+            if j >= 0:
+                s -= Lh[i, a] * y[j]
+        prev = s - Lh[i, last] * prev
+        y[i] = prev
+        out[i] = ti + prev
+    for i in range(m, N):
+        ti = t[i]
+        s = v[i] + c[i] * ti
+        for a in range(last):
+            s -= Lh[i, a] * y[i - st[a]]
+        prev = s - Lh[i, last] * prev
+        y[i] = prev
+        out[i] = ti + prev
+    return out
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _true_norm2(Lh, st, D, r):  # type: ignore[no-untyped-def]
+    """``||D~ (I + Lh) r||^2``: the true residual of the split system's residual ``r``."""
+    N, nd = Lh.shape
+    acc = 0.0
+    for i in range(N):
+        s = r[i]
+        for a in range(nd):
+            j = i - st[a]
+            if j >= 0:
+                s += Lh[i, a] * r[j]
+        s *= D[i]
+        acc += s * s
+    return acc
+
+
+@numba.njit(cache=True)
+def _fill_weights(S, offs, step):  # type: ignore[no-untyped-def]
+    """``W[a, c]``: sampled weight of the ILU(0) fill made by slot ``a`` of a row and slot
+    ``c`` of that neighbour's row (diagonals in place of pivots)."""
+    N, K = S.shape
+    n = (K - 1) // 2
+    W = np.zeros((K, K))
+    for i in range(0, N, step):
+        di = S[i, n]
+        for a in range(K):
+            la = S[i, a]
+            if a == n or la == 0.0:
+                continue
+            k = i + offs[a]
+            w = la / (S[k, n] * di)
+            for cc in range(K):
+                if cc != n and cc != K - 1 - a:
+                    W[a, cc] += w * S[k, cc]
+    return W
 
 
 @numba.njit(cache=True)
@@ -201,16 +345,45 @@ def _p_update(p, r, v, beta, omega):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _axpy_to(out, x, alpha, y):  # type: ignore[no-untyped-def]
-    # out = x - alpha * y
-    for i in range(out.shape[0]):
-        out[i] = x[i] - alpha * y[i]
+def _s_update(s, r, alpha, v):  # type: ignore[no-untyped-def]
+    # s = r - alpha v, returns ||s||^2
+    acc = 0.0
+    for i in range(s.shape[0]):
+        si = r[i] - alpha * v[i]
+        s[i] = si
+        acc += si * si
+    return acc
 
 
 @numba.njit(cache=True)
-def _x_update(x, alpha, phat, omega, shat):  # type: ignore[no-untyped-def]
+def _dot2(t, s):  # type: ignore[no-untyped-def]
+    # (t . t, t . s)
+    tt = 0.0
+    ts = 0.0
+    for i in range(t.shape[0]):
+        tt += t[i] * t[i]
+        ts += t[i] * s[i]
+    return tt, ts
+
+
+@numba.njit(cache=True)
+def _xr_update(x, r, rhat, alpha, p, omega, s, t):  # type: ignore[no-untyped-def]
+    # x += alpha p + omega s; r = s - omega t; returns (||r||^2, rhat . r)
+    rr = 0.0
+    rh = 0.0
     for i in range(x.shape[0]):
-        x[i] += alpha * phat[i] + omega * shat[i]
+        x[i] += alpha * p[i] + omega * s[i]
+        ri = s[i] - omega * t[i]
+        r[i] = ri
+        rr += ri * ri
+        rh += rhat[i] * ri
+    return rr, rh
+
+
+@numba.njit(cache=True)
+def _axpy(x, alpha, p):  # type: ignore[no-untyped-def]
+    for i in range(x.shape[0]):
+        x[i] += alpha * p[i]
 
 
 # --------------------------------------------------------------------- the system
@@ -222,6 +395,76 @@ def _offsets(shape: tuple[int, ...]) -> NDArray[np.int64]:
         s *= n
     st = np.asarray(list(reversed(strides)), dtype=np.int64)
     return np.concatenate([-st, [0], st[::-1]]).astype(np.int64)
+
+
+def _reflection_maps(
+    shape: tuple[int, ...], flips: tuple[bool, ...]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Node and slot maps of the node order with the axes ``flips`` reversed.
+
+    Node ``i`` of the new order is node ``perm[i]`` of the old; reversing axis k also
+    swaps its backward and forward slots (columns ``k`` and ``2n - k``): new slot ``a`` is
+    old slot ``cols[a]``.
+    """
+    n = len(shape)
+    K = 2 * n + 1
+    cols = np.arange(K, dtype=np.int64)
+    for k in range(n):
+        if flips[k]:
+            cols[k], cols[K - 1 - k] = K - 1 - k, k
+    sl = tuple(slice(None, None, -1) if f else slice(None) for f in flips)
+    perm = np.ascontiguousarray(
+        np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape)[sl].ravel()
+    )
+    return perm, cols
+
+
+def _reflect_vector(v: Array, shape: tuple[int, ...], flips: tuple[bool, ...]) -> Array:
+    """``v`` in the reflected node order (an involution: also maps it back)."""
+    if not any(flips):
+        return v
+    sl = tuple(slice(None, None, -1) if f else slice(None) for f in flips)
+    return np.ascontiguousarray(v.reshape(shape)[sl].ravel())
+
+
+def _choose_reflection(S: Array, offs: NDArray[np.int64], n: int) -> tuple[bool, ...]:
+    """The axis reflection with the least estimated ILU(0) dropped fill (module docstring).
+
+    Reflecting every axis reverses the whole order, which swaps the roles of L and U; the
+    estimate is symmetric under it, so only ``2^(n-1)`` candidates (axis 0 kept) are
+    scored. Ties keep the natural order.
+    """
+    N, K = S.shape
+    if n == 1:
+        return (False,)
+    step = max(1, N // _FILL_SAMPLES)
+    W = _fill_weights(S, offs, step)
+    best: tuple[bool, ...] = (False,) * n
+    best_score = np.inf
+    for rest in itertools.product((False, True), repeat=n - 1):
+        flips = (False,) + rest
+        lower = np.zeros(K, dtype=bool)
+        for k in range(n):
+            lower[K - 1 - k if flips[k] else k] = True
+        upper = ~lower
+        upper[n] = False
+        score = float(W[np.ix_(lower, upper)].sum())
+        if score < best_score * (1 - 1e-12):
+            best, best_score = flips, score
+    return best
+
+
+@dataclass
+class _ILU0:
+    """ILU(0) of the system in a reflected node order, in unit-triangular form."""
+
+    flips: tuple[bool, ...]
+    strides: NDArray[np.int64]
+    D: Array
+    dinv: Array
+    c: Array
+    Lh: Array
+    Uh: Array
 
 
 class StencilSystem:
@@ -242,7 +485,7 @@ class StencilSystem:
         self.offsets = _offsets(self.shape)
         if self.S.shape != (int(np.prod(self.shape)), 2 * self.nd + 1):
             raise ValueError(f"`S` must have shape (prod(shape), 2n+1), got {self.S.shape}")
-        self._ilu_diag: Array | None = None
+        self._ilu: dict[str, _ILU0] = {}
         self.diagonal = np.ascontiguousarray(self.S[:, self.nd])
 
     @property
@@ -276,9 +519,21 @@ class StencilSystem:
         return StencilSystem(T, self.shape)
 
     # ---------------------------------------------------------------- preconditioners
-    def setup(self, preconditioner: str) -> None:
-        if preconditioner == "ilu0" and self._ilu_diag is None:
-            self._ilu_diag = _ilu0_diagonal(self.S, self.offsets, self.nd)
+    def setup(self, preconditioner: str, ordering: str = "auto") -> None:
+        """Build (once) the preconditioner; ``ordering`` as in :class:`LinearSolverSettings`."""
+        if preconditioner != "ilu0" or ordering in self._ilu:
+            return
+        if ordering not in ORDERINGS:
+            raise ValueError(f"`ordering` must be one of {ORDERINGS}, got {ordering!r}")
+        n = self.nd
+        if ordering == "auto":
+            flips = _choose_reflection(self.S, self.offsets, n)
+        else:
+            flips = (False,) * n
+        perm, cols = _reflection_maps(self.shape, flips)
+        D, dinv, c, Lh, Uh = _ilu0_tables(self.S, perm, cols, self.offsets, n)
+        strides = np.ascontiguousarray(self.offsets[n + 1 :][::-1])  # s_0 > ... > s_{n-1}
+        self._ilu[ordering] = _ILU0(flips, strides, D, dinv, c, Lh, Uh)
 
 
 def _stencil_to_csr(S: Array, offs: NDArray[np.int64]) -> sp.csr_matrix:
@@ -314,32 +569,52 @@ def solve_linear(
     -------
     x : ndarray, shape (N,)
     info : LinearSolveInfo
+        ``info.residual`` is the true ``||b - M x|| / ||b||`` (0 for ``b = 0``);
+        ``info.converged`` says whether it is at most the tolerance.
     """
     st = settings or LinearSolverSettings()
     tol = st.rtol if rtol is None else rtol
     b = np.ascontiguousarray(b, dtype=float)
-    bnorm = float(np.linalg.norm(b))
+    if b.shape != (system.size,):
+        raise ValueError(f"`b` must have shape ({system.size},), got {b.shape}")
+    bnorm = float(np.sqrt(_dot(b, b)))
     if st.method == "direct":
         t0 = time.perf_counter()
         lu = spla.splu(system.to_csr().tocsc())
         t1 = time.perf_counter()
         x = np.asarray(lu.solve(b))
         t2 = time.perf_counter()
-        res = float(np.linalg.norm(system.residual(x, b))) / max(bnorm, 1e-300)
-        return x, LinearSolveInfo("direct", 1, res, True, t1 - t0, t2 - t1, [res])
+        rt = system.residual(x, b)
+        res = float(np.sqrt(_dot(rt, rt))) / bnorm if bnorm > 0 else 0.0
+        return x, LinearSolveInfo("direct", 1, res, res <= tol, t1 - t0, t2 - t1, [res])
     t0 = time.perf_counter()
-    system.setup(st.preconditioner)
+    pre = st.preconditioner
+    ilu = None
+    if pre == "ilu0":
+        system.setup("ilu0", st.ordering)
+        ilu = system._ilu[st.ordering]
+        if not (np.all(ilu.D > 0) and np.all(np.isfinite(ilu.dinv))):
+            pre, ilu = "jacobi", None  # not an M-matrix: ILU(0) may break down
     t1 = time.perf_counter()
-    if st.preconditioner == "ilu0":
-        x, its, hist = _solve_eisenstat(system, b, x0, tol, st.maxiter)
+    if x0 is not None:
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        if x0.shape != b.shape:
+            raise ValueError(f"`x0` must have shape {b.shape}, got {x0.shape}")
+        r0 = system.residual(x0, b)
+        res0 = float(np.sqrt(_dot(r0, r0))) / bnorm if bnorm > 0 else 0.0
+        if res0 <= tol:  # already converged: keep the warm start exactly
+            t2 = time.perf_counter()
+            return x0.copy(), LinearSolveInfo(
+                f"bicgstab+{pre}", 0, res0, True, t1 - t0, t2 - t1, [res0]
+            )
+    if ilu is not None:
+        x, its, hist = _solve_eisenstat(system, ilu, b, x0, tol, st.maxiter)
     else:
         x, its, hist = _solve_jacobi(system, b, x0, tol, st.maxiter)
     t2 = time.perf_counter()
     rt = system.residual(x, b)
     res = float(np.sqrt(_dot(rt, rt))) / bnorm if bnorm > 0 else 0.0
-    return x, LinearSolveInfo(
-        f"bicgstab+{st.preconditioner}", its, res, res <= tol, t1 - t0, t2 - t1, hist
-    )
+    return x, LinearSolveInfo(f"bicgstab+{pre}", its, res, res <= tol, t1 - t0, t2 - t1, hist)
 
 
 def _solve_jacobi(
@@ -349,121 +624,153 @@ def _solve_jacobi(
     d = system.diagonal
     tmp = np.empty_like(b)
 
-    def op(v: Array) -> Array:
+    def op(v: Array, out: Array) -> Array:
         np.divide(v, d, out=tmp)
-        return system.matvec(tmp)
+        return _matvec(system.S, system.offsets, tmp, out)
 
-    y0 = None if x0 is None else np.asarray(x0, dtype=float) * d
+    y0 = None if x0 is None else x0 * d
     y, its, hist = _bicgstab(op, b, y0, rtol, maxiter)
     return y / d, its, hist
 
 
 def _solve_eisenstat(
-    system: StencilSystem, b: Array, x0: Array | None, rtol: float, maxiter: int
+    system: StencilSystem,
+    ilu: _ILU0,
+    b: Array,
+    x0: Array | None,
+    rtol: float,
+    maxiter: int,
 ) -> tuple[Array, int, list[float]]:
     """BiCGSTAB on the split ILU(0)-preconditioned system, applied by Eisenstat's trick.
 
-    Solves ``D~ (D~+L)^{-1} A (D~+U)^{-1} y = D~ (D~+L)^{-1} b`` and returns
-    ``x = (D~+U)^{-1} y``. The Krylov residual is that of the transformed system, so the
-    true residual is checked at the end and the iteration resumed with a tighter target
-    until ``||b - A x|| <= rtol ||b||``.
+    In the reflected order, solves ``(I+Lh)^{-1} D~^{-1} A (I+Uh)^{-1} y =
+    (I+Lh)^{-1} D~^{-1} b`` and returns ``x = (I+Uh)^{-1} y``. The Krylov residual is
+    that of the transformed system, so the true residual is checked at the end and the
+    iteration resumed with a tighter target until ``||b - A x|| <= rtol ||b||``.
     """
-    S, offs, nd = system.S, system.offsets, system.nd
-    D = system._ilu_diag
-    assert D is not None
-    Dinv = 1.0 / D
+    shape, flips = system.shape, ilu.flips
+    Lh, Uh, strides, c = ilu.Lh, ilu.Uh, ilu.strides, ilu.c
     t = np.empty_like(b)
     yb = np.empty_like(b)
 
-    def op(v: Array) -> Array:
-        return _eisenstat_apply(S, offs, nd, D, Dinv, v, t, yb, np.empty_like(v))
+    def op(v: Array, out: Array) -> Array:
+        return _eisenstat(Lh, Uh, strides, c, v, t, yb, out)
 
-    bhat = D * _lower_solve(S, offs, nd, Dinv, b, np.empty_like(b))
-    y = None if x0 is None else _upper_part(S, offs, nd, D, np.asarray(x0, dtype=float))
     bnorm = float(np.sqrt(_dot(b, b)))
-    bhnorm = float(np.sqrt(_dot(bhat, bhat)))
-    target = rtol * bhnorm / bnorm if bnorm > 0 else rtol
+    if bnorm == 0.0:
+        return np.zeros_like(b), 0, [0.0]
+    bp = _reflect_vector(b, shape, flips)
+    bhat = _unit_lower(Lh, strides, bp * ilu.dinv, np.empty_like(b))
+    y = None
+    if x0 is not None:
+        y = _unit_upper_times(Uh, strides, _reflect_vector(x0, shape, flips), np.empty_like(b))
+    D = ilu.D
+
+    def true_norm(r: Array) -> float:
+        return float(np.sqrt(_true_norm2(Lh, strides, D, r))) / bnorm
+
+    target = rtol
     its_total = 0
     hist: list[float] = []
     x = np.zeros_like(b)
     for _ in range(8):
-        y, its, h = _bicgstab(op, bhat, y, target, maxiter - its_total)
+        y, its, h = _bicgstab(op, bhat, y, target, maxiter - its_total, true_norm)
         its_total += its
         hist.extend(h)
-        x = _upper_solve(S, offs, nd, Dinv, y, np.empty_like(y))
+        x = _reflect_vector(_unit_upper(Uh, strides, y, np.empty_like(y)), shape, flips)
         r = system.residual(x, b)
-        true = float(np.sqrt(_dot(r, r))) / bnorm if bnorm > 0 else 0.0
+        true = float(np.sqrt(_dot(r, r))) / bnorm
         if true <= rtol or its_total >= maxiter:
             break
-        last = max(h[-1], 1e-300)
-        target = 0.5 * last * rtol / true  # the transformed residual needed, with a margin
+        target *= 0.5 * rtol / true  # the recurrence drifted from the true residual
     return x, its_total, hist
 
 
-@numba.njit(cache=True)
-def _upper_part(S, offs, nd, D, x):  # type: ignore[no-untyped-def]
-    """``(D~ + U) x``: the transformed unknown of a warm start."""
-    N, K = S.shape
-    out = np.empty_like(x)
-    for i in range(N):
-        s = D[i] * x[i]
-        for a in range(nd + 1, K):
-            j = i + offs[a]
-            if j < N:
-                s += S[i, a] * x[j]
-        out[i] = s
-    return out
-
-
 def _bicgstab(
-    op: Callable[[Array], Array], b: Array, x0: Array | None, rtol: float, maxiter: int
+    op: Callable[[Array, Array], Array],
+    b: Array,
+    x0: Array | None,
+    rtol: float,
+    maxiter: int,
+    true_norm: Callable[[Array], float] | None = None,
 ) -> tuple[Array, int, list[float]]:
     """Unpreconditioned BiCGSTAB (van der Vorst 1992) on ``op(x) = b``.
 
-    Vector work runs in small numba kernels: BLAS threads that spin between calls starve
-    the main thread on a busy two-core machine.
+    ``op(v, out)`` writes into ``out``. Stops when the relative residual is at most
+    ``rtol``; with ``true_norm`` (the relative norm of the original system's residual
+    belonging to a residual of this one) the test is on that norm instead, evaluated
+    only where the ratio of the two norms last seen predicts convergence. Vector work runs
+    in small fused numba kernels (five passes per iteration): BLAS threads that spin
+    between calls starve the main thread on a busy two-core machine.
     """
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
         return np.zeros_like(b), 0, [0.0]
-    x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=float)
-    r = b - op(x) if x0 is not None else b.copy()
-    hist = [float(np.sqrt(_dot(r, r))) / bnorm]
-    if hist[-1] <= rtol or maxiter <= 0:
+    v = np.zeros_like(b)
+    if x0 is None:
+        x = np.zeros_like(b)
+        r = b.copy()
+    else:
+        x = np.array(x0, dtype=float)
+        r = b - op(x, v)
+    rr = _dot(r, r)
+    hist = [float(np.sqrt(rr)) / bnorm]
+    ratio = 1.0
+    if true_norm is not None:
+        tn = true_norm(r)
+        ratio = tn / max(hist[-1], 1e-300)
+
+    def done(vec: Array, cheap: float) -> bool:
+        nonlocal ratio
+        if true_norm is None:
+            return cheap <= rtol
+        if ratio * cheap > 2.0 * rtol:
+            return False
+        tn = true_norm(vec)
+        ratio = tn / max(cheap, 1e-300)
+        return tn <= rtol
+
+    if done(r, hist[-1]) or maxiter <= 0:
         return x, 0, hist
     rhat = r.copy()
+    rho_new = rr
     rho = alpha = omega = 1.0
-    v = np.zeros_like(b)
+    v[:] = 0.0
     p = np.zeros_like(b)
     s = np.empty_like(b)
+    tv = np.empty_like(b)
     its = 0
     while its < maxiter:
         its += 1
-        rho_new = _dot(rhat, r)
         if rho_new == 0.0:  # breakdown: restart from the current iterate
-            r = b - op(x)
+            r = b - op(x, v)
             rhat = r.copy()
             rho_new = _dot(rhat, r)
             p[:] = 0.0
             v[:] = 0.0
             rho = alpha = omega = 1.0
+            if rho_new == 0.0:
+                break
         beta = (rho_new / rho) * (alpha / omega)
         rho = rho_new
         _p_update(p, r, v, beta, omega)
-        v = op(p)
-        alpha = rho / _dot(rhat, v)
-        _axpy_to(s, r, alpha, v)
-        snorm = np.sqrt(_dot(s, s)) / bnorm
-        if snorm <= rtol:
-            x += alpha * p
+        op(p, v)
+        rv = _dot(rhat, v)
+        if rv == 0.0:
+            rho_new = 0.0
+            continue
+        alpha = rho / rv
+        ss = _s_update(s, r, alpha, v)
+        snorm = float(np.sqrt(ss)) / bnorm
+        if done(s, snorm):
+            _axpy(x, alpha, p)
             hist.append(snorm)
             break
-        t = op(s)
-        tt = _dot(t, t)
-        omega = _dot(t, s) / tt if tt > 0 else 0.0
-        _x_update(x, alpha, p, omega, s)
-        _axpy_to(r, s, omega, t)
-        hist.append(np.sqrt(_dot(r, r)) / bnorm)
-        if hist[-1] <= rtol or omega == 0.0:
+        op(s, tv)
+        tt, ts = _dot2(tv, s)
+        omega = ts / tt if tt > 0 else 0.0
+        rr, rho_new = _xr_update(x, r, rhat, alpha, p, omega, s, tv)
+        hist.append(float(np.sqrt(rr)) / bnorm)
+        if omega == 0.0 or done(r, hist[-1]):
             break
     return x, its, hist
