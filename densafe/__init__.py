@@ -1,7 +1,39 @@
-"""densafe: safe controllers from density functions (Chen, Singletary, Ames)."""
+"""densafe: provably safe controllers from density functions.
 
+Implements Chen, Singletary and Ames, "Density Functions for Guaranteed Safety on Robotic
+Systems": the discounted HJB equation on a grid (the primal), the stationary density of the
+closed loop (the dual: kernel density estimation, characteristics, discrete adjoint), and
+the primal-dual Algorithm 1 that drives the density in a danger set to zero.
+"""
+
+from densafe.density import DensityResult, stationary_density
 from densafe.grid import Grid
+from densafe.hjb import HJBSettings, HJBSolution, LinearSolverSettings, evaluate_policy, solve_hjb
+from densafe.policy import GridPolicy, load_policy
 from densafe.problem import ControlAffine, QuadraticCost
+from densafe.supply import Gaussian, Mixture, SampleSupply, TruncatedGaussian
+from densafe.synthesis import SafeControlProblem, SynthesisResult, load, synthesize
 
-__all__ = ["Grid", "ControlAffine", "QuadraticCost"]
+__all__ = [
+    "ControlAffine",
+    "DensityResult",
+    "Gaussian",
+    "Grid",
+    "GridPolicy",
+    "HJBSettings",
+    "HJBSolution",
+    "LinearSolverSettings",
+    "Mixture",
+    "QuadraticCost",
+    "SafeControlProblem",
+    "SampleSupply",
+    "SynthesisResult",
+    "TruncatedGaussian",
+    "evaluate_policy",
+    "load",
+    "load_policy",
+    "solve_hjb",
+    "stationary_density",
+    "synthesize",
+]
 __version__ = "0.1.0"

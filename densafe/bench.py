@@ -133,7 +133,8 @@ def bench_hjb(
 
     # (d) full policy iteration on the quadratic cost ||u - u0||^2, cold and warm-started
     settings = HJBSettings(linear=LinearSolverSettings(rtol=rtol))
-    kw = dict(dynamics=dyn, cost=cost, kappa=kappa, u_lo=[u_lo], u_hi=[u_hi], settings=settings)
+    kw: dict[str, Any] = dict(dynamics=dyn, cost=cost, kappa=kappa, u_lo=[u_lo], u_hi=[u_hi],
+                              settings=settings)
     say("(d) policy iteration, cold")
     ts_d, sol = _time(lambda: solve_hjb(grid, **kw), max(1, repeat - 1))
     rows.append(BenchRow("(d) policy iteration, cold", ts_d,

@@ -240,6 +240,39 @@ class TruncatedGaussian(Gaussian):
         inside = np.all((xa >= self.lo.reshape(shp)) & (xa <= self.hi.reshape(shp)), axis=0)
         return np.where(inside, self.intensity * self._density(xa), 0.0)
 
+    def _on_grid_raw(self, grid: Grid) -> Array:
+        """Node densities that keep the mass of a box thinner than the grid.
+
+        Sec. V's ``X0`` is 0.02 rad wide in ``theta`` while a cell is 0.05 rad: sampled at
+        the nodes, ``phi_+`` would vanish. For diagonal ``cov`` each node instead gets
+        ``int phi_+ hat_I dx / cell_volume`` (``hat_I`` the multilinear hat function of node
+        I), a product of 1-D integrals done by a fine trapezoid rule: the nodal field then
+        carries exactly the mass of ``phi_+`` inside the grid, as the adjoint's
+        ``kappa sum(rho) dV = sum(phi) dV = Phi_+`` needs. Otherwise: the pdf at the nodes.
+        """
+        if not self.diagonal:
+            return super()._on_grid_raw(grid)
+        sd = np.sqrt(np.diag(self.cov))
+        factors = []
+        for k, ax in enumerate(grid.axes):
+            a, b = max(self.lo[k], ax[0]), min(self.hi[k], ax[-1])
+            w = np.zeros(ax.size)
+            if b > a:
+                t = np.linspace(a, b, 20_001)
+                dens = stats.norm.pdf(t, loc=self.mean[k], scale=sd[k])
+                q = np.full(t.size, (b - a) / (t.size - 1))
+                q[[0, -1]] *= 0.5  # trapezoid weights
+                pos = (t - ax[0]) / grid.spacing[k]
+                i = np.clip(np.floor(pos).astype(int), 0, ax.size - 2)
+                f = pos - i
+                np.add.at(w, i, dens * q * (1 - f))
+                np.add.at(w, i + 1, dens * q * f)
+            factors.append(w / grid.spacing[k])
+        out = self.intensity * factors[0]
+        for w in factors[1:]:
+            out = np.multiply.outer(out, w)
+        return np.asarray(out).reshape(grid.shape)
+
     def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
         N = self._count(N)
         gen = as_generator(rng)

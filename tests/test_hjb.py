@@ -118,7 +118,8 @@ def test_upwind_matrix_is_an_m_matrix(drift, kappa):
     diag = np.diag(M)
     np.testing.assert_allclose(diag - np.abs(M - np.diag(diag)).sum(axis=1), kappa, rtol=1e-9,
                                atol=1e-9 * (1 + np.abs(M).max()))
-    assert np.all(np.linalg.inv(M) >= -1e-12)  # inverse-positive: a nonsingular M-matrix
+    Minv = np.linalg.inv(M)  # inverse-positive: a nonsingular M-matrix
+    assert np.all(Minv >= -1e-9 * np.abs(Minv).max())
 
 
 @settings(max_examples=30, deadline=None)

@@ -55,9 +55,11 @@ def test_builders():
     mask = sc.danger_mask(g)
     assert mask.shape == g.shape and mask.dtype == bool
     assert 0 < mask.mean() < 0.5
-    # the margin only adds nodes
+    # the shipped margin is 0 (the KDE bandwidth is the margin); a margin only adds nodes
     raw = sc.in_danger(g.points())
-    assert np.all(mask >= raw) and mask.sum() > raw.sum()
+    np.testing.assert_array_equal(mask, raw)
+    wide = sc.in_danger(g.points(), margin=0.04)
+    assert np.all(wide >= raw) and wide.sum() > raw.sum()
     x = g.points()[:, :3, 0, 0, 0]
     assert sc.dynamics()(x, np.zeros((1, 3))).shape == (4, 3)
     u0 = sc.legacy_controller()

@@ -69,3 +69,20 @@ def test_no_mass_inside_grid_raises():
         TruncatedGaussian([5, 5], np.eye(2), [4, 4], [6, 6]).on_grid(g)
     with pytest.raises(ValueError, match="supply"):
         SampleSupply(np.array([[5.0], [5.0]])).on_grid(g)
+
+
+def test_thin_truncated_gaussian_keeps_its_mass_on_a_coarse_grid():
+    # X0 of Sec. V is thinner than a grid cell in theta and theta_dot
+    from densafe import Grid
+    from densafe.supply import TruncatedGaussian
+
+    sup = TruncatedGaussian([-1.85, 0, 0, 0], np.diag([0.25, 0.01, 1e-4, 4e-4]),
+                            [-1.9, -0.1, -0.01, -0.02], [1.8, 0.1, 0.01, 0.02])
+    g = Grid([-2.1, -0.6, -0.4, -1.5], [2.1, 2.0, 0.4, 1.5], (49, 14, 18, 12))
+    phi = sup.on_grid(g)
+    assert np.all(phi >= 0)
+    assert phi.sum() * g.cell_volume == pytest.approx(sup.total, rel=1e-6)
+    # the mass sits on the nodes around X0 only
+    x = g.points()
+    far = np.abs(x[2]) > 2 * g.spacing[2]
+    assert np.all(phi[far] == 0)
