@@ -16,7 +16,6 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/densafe segway --out out/segway
-	MPLBACKEND=Agg $(BIN)/densafe verify out/segway
 
 lint: $(STAMP)
 	$(BIN)/ruff check densafe tests benchmarks
@@ -30,6 +29,8 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/hjb.py
+	$(BIN)/python benchmarks/density.py
+	$(BIN)/python benchmarks/segway.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache

@@ -33,7 +33,8 @@ from densafe.density.kde import check_bandwidth, default_bandwidth, kde_on_grid
 from densafe.density.result import DensityResult
 from densafe.density.rollout import RolloutError, closed_loop, horizon_steps, rollout
 from densafe.grid import Grid
-from densafe.hjb.operator import system_matrix
+from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
+from densafe.hjb.operator import UpwindStencil, system_matrix
 from densafe.supply import Supply, as_generator
 
 __all__ = [
@@ -221,25 +222,25 @@ def _drift_on_grid(grid: Grid, dynamics: Any, policy: Any) -> Array:
 
 def _solve_transposed(grid: Grid, drift: Array, kappa: float, phi: Array, solver: str,
                       rtol: float) -> tuple[Array, dict[str, Any]]:
-    Mt = system_matrix(grid, drift, kappa).T.tocsr()
     b = phi.ravel()
-    if solver == "direct" or (solver == "auto" and grid.size <= 60_000):
-        rho = np.asarray(spla.spsolve(Mt.tocsc(), b))
-        used = "direct"
-    else:
-        # the transpose of an M-matrix with diagonal dominance kappa: ILU-BiCGSTAB
-        ilu = spla.spilu(Mt.tocsc(), drop_tol=1e-5, fill_factor=20)
-        prec = spla.LinearOperator(Mt.shape, ilu.solve)
-        rho, code = spla.bicgstab(Mt, b, rtol=rtol, atol=0.0, M=prec, maxiter=2000)
-        if code != 0:
-            rho, code = spla.gmres(Mt, b, x0=rho, rtol=rtol, atol=0.0, M=prec, restart=60,
-                                   maxiter=200)
-        if code != 0:
-            raise RuntimeError(f"density_adjoint: the iterative solve did not converge ({code})")
-        used = "bicgstab+ilu"
-    bnorm = float(np.linalg.norm(b))
-    res = float(np.linalg.norm(Mt @ rho - b)) / max(bnorm, 1e-300)
-    return rho.reshape(grid.shape), {"solver": used, "residual": res}
+    if solver == "direct" or (solver == "auto" and grid.size <= 20_000):
+        Mt = system_matrix(grid, drift, kappa).T.tocsc()
+        rho = np.asarray(spla.spsolve(Mt, b))
+        res = float(np.linalg.norm(Mt @ rho - b)) / max(float(np.linalg.norm(b)), 1e-300)
+        return rho.reshape(grid.shape), {"solver": "direct", "residual": res}
+    # the HJB step's own solver on the transposed stencil (an M-matrix too)
+    st = UpwindStencil(grid)
+    S = -st.slot_values(drift)
+    S[:, grid.ndim] += kappa
+    system = StencilSystem(S, grid.shape).transpose()
+    rho, info = solve_linear(system, b, settings=LinearSolverSettings(rtol=rtol, maxiter=5000))
+    if not info.converged:
+        raise RuntimeError(
+            f"density_adjoint: the iterative solve stopped at residual {info.residual:.2e} "
+            f"> rtol = {rtol:g} after {info.iterations} iterations"
+        )
+    return rho.reshape(grid.shape), {"solver": info.method, "residual": info.residual,
+                                     "iterations": info.iterations}
 
 
 def density_adjoint(
@@ -271,8 +272,8 @@ def density_adjoint(
     supply : Supply
     kappa : float
     solver : {"auto", "direct", "iterative"}
-        SuperLU, or BiCGSTAB with an ILU preconditioner; "auto" picks direct up to 60000
-        nodes.
+        SuperLU, or the HJB step's BiCGSTAB/ILU(0) on the transposed stencil; "auto" picks
+        direct up to 20000 nodes.
     rtol : float
         Relative residual of the iterative solver.
 
