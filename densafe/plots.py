@@ -121,8 +121,8 @@ def plot_segway_paths(sc: SegwayScenario, t: np.ndarray, x_u0: np.ndarray, x_us:
     fig = _figure((11, 4.5))
     ax = fig.subplots()
     c = sc.danger.obstacle_center
-    ax.add_patch(Circle((float(c[0]), float(c[1])), sc.danger.obstacle_radius, color="0.35", alpha=0.6,
-                        label="obstacle"))
+    ax.add_patch(Circle((float(c[0]), float(c[1])), sc.danger.obstacle_radius, color="0.35",
+                        alpha=0.6, label="obstacle"))
     for x, col, name in ((x_u0, "tab:blue", "legacy $u_0$"), (x_us, "tab:red", "safe $u^*$")):
         tip = pole_tip(x.T, sc.params)
         ax.plot(tip[0], tip[1], ":", color=col, lw=2, label=f"pole tip, {name}")
