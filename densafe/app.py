@@ -31,7 +31,8 @@ def segway_problem(sc: SegwayScenario) -> SafeControlProblem:
         u_hi=hi,
         danger=lambda x: sc.in_danger(x, margin=margin),
         supply=sc.supply(),
-        parameters=sc.to_json_dict(),
+        # where the scenario was read from is not part of the problem
+        parameters={k: v for k, v in sc.to_json_dict().items() if k != "source"},
     )
 
 
@@ -131,8 +132,12 @@ def run_segway(*, config: str | Path | None = None, out: str | Path = "out/segwa
                verify_samples: int | None = None) -> int:
     """``densafe segway``: Algorithm 1 on the Segway, then files, figures and verification."""
     t0 = time.perf_counter()
-    sc = load_scenario(config)
     out_dir = Path(resume if resume is not None else out)
+    if resume is not None and config is None:
+        # continue the very problem the interrupted run solved
+        sc = _saved_scenario(out_dir)
+    else:
+        sc = load_scenario(config)
     dens = density or "kde"
     if dens not in ("kde", "adjoint"):
         raise ValueError(f"`--density` must be kde or adjoint, got {dens!r}")
@@ -190,14 +195,18 @@ def _print_verification(ver: dict[str, Any]) -> None:
               f"reached s_des {100 * r['frac_reached']:.1f}%")
 
 
+def _saved_scenario(d: Path) -> SegwayScenario:
+    scen_path = d / "scenario.json"
+    if not scen_path.exists():
+        raise FileNotFoundError(f"{d}: no scenario.json (run `densafe segway --out {d}` first)")
+    return SegwayScenario.from_dict(json.loads(scen_path.read_text())["config"], str(scen_path))
+
+
 def run_verify(directory: str | Path, *, samples: int = 10_000, seed: int = 1,
                progress: bool = True) -> int:
     """``densafe verify DIR``: Monte Carlo check of the saved ``u*`` against ``u0``."""
     d = Path(directory)
-    scen_path = d / "scenario.json"
-    if not scen_path.exists():
-        raise FileNotFoundError(f"{d}: no scenario.json (run `densafe segway --out {d}` first)")
-    sc = SegwayScenario.from_dict(json.loads(scen_path.read_text())["config"], str(scen_path))
+    sc = _saved_scenario(d)
     res = load(d / "result.npz")
     print(f"densafe verify: {samples} runs from phi_+ under u* and u0 (RK4, dt = {sc.verify.dt} "
           f"s, {sc.horizon} s)")
