@@ -30,6 +30,7 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/hjb.py
 	$(BIN)/python benchmarks/density.py
+	$(BIN)/python benchmarks/policy.py
 	$(BIN)/python benchmarks/segway.py
 
 clean:

@@ -188,6 +188,8 @@ def _interp_kernel(values, pts, lo, dx, shape, strides, out):  # type: ignore[no
     nc = values.shape[0]
     ncorner = 1 << n
     frac = np.empty(n)
+    w = np.empty(ncorner)
+    off = np.empty(ncorner, np.int64)
     for q in range(nq):
         base = 0
         bad = False
@@ -196,31 +198,29 @@ def _interp_kernel(values, pts, lo, dx, shape, strides, out):  # type: ignore[no
             if np.isnan(t):
                 bad = True
                 t = 0.0
-            if t < 0.0:
-                t = 0.0
             top = shape[k] - 1
-            if t >= top:
-                t = float(top)
-            i = int(t)
-            if i >= top:
-                i = top - 1
+            t = min(max(t, 0.0), float(top))
+            i = min(int(t), top - 1)
             frac[k] = t - i
             base += i * strides[k]
         if bad:  # a NaN state gives NaN, never a silently clamped value
             for c in range(nc):
                 out[c, q] = np.nan
             continue
+        # corner weights and offsets by doubling: 2 + 4 + ... + 2^n products
+        w[0] = 1.0
+        off[0] = base
+        cnt = 1
+        for k in range(n):
+            fk = frac[k]
+            sk = strides[k]
+            for j in range(cnt):
+                w[j + cnt] = w[j] * fk
+                off[j + cnt] = off[j] + sk
+                w[j] *= 1.0 - fk
+            cnt *= 2
         for c in range(nc):
-            out[c, q] = 0.0
-        for corner in range(ncorner):
-            w = 1.0
-            off = 0
-            for k in range(n):
-                if (corner >> k) & 1:
-                    w *= frac[k]
-                    off += strides[k]
-                else:
-                    w *= 1.0 - frac[k]
-            if w != 0.0:
-                for c in range(nc):
-                    out[c, q] += w * values[c, base + off]
+            acc = 0.0
+            for j in range(ncorner):
+                acc += w[j] * values[c, off[j]]
+            out[c, q] = acc

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -119,30 +120,63 @@ def _scalar_pieces(
 ) -> Array:
     """Exact scalar-input minimization over the pieces cut by the breakpoints -a_k / b_k."""
     n = a.shape[0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        bp = np.where(b != 0.0, -a / b, np.inf)
-    bp = np.sort(np.clip(bp, lo, hi), axis=0)  # (n, *b)
-    edges = np.concatenate([np.full((1,) + a.shape[1:], lo), bp, np.full((1,) + a.shape[1:], hi)])
-    best_u = None
-    best_h = None
-    for j in range(n + 1):
-        left, right = edges[j], edges[j + 1]
-        mid = 0.5 * (left + right)
-        f_mid = a + b * mid
-        D = np.where(f_mid > 0.0, Dp, Dm)  # the sign pattern of this piece
-        slope = np.sum(b * D, axis=0)
-        u = np.clip(ref - slope / (2.0 * R), left, right)
-        f = a + b * u
-        h = c0 + R * (u - ref) ** 2 + upwind_hamiltonian(0.0, f, Dp, Dm)
-        if best_u is None:
-            best_u, best_h = u, h
-        else:
-            assert best_h is not None
-            better = h < best_h
-            best_u = np.where(better, u, best_u)
-            best_h = np.where(better, h, best_h)
-    assert best_u is not None
-    return best_u
+    shape = a.shape[1:]
+
+    def flat(z: Array) -> Array:
+        return np.ascontiguousarray(np.broadcast_to(z, (n,) + shape).reshape(n, -1))
+
+    def flat1(z: Array) -> Array:
+        return np.ascontiguousarray(np.broadcast_to(z, shape).reshape(-1))
+
+    out = np.empty(int(np.prod(shape)) if shape else 1)
+    _pieces_kernel(flat(a), flat(b), flat1(ref), flat1(c0), float(R), flat(Dp), flat(Dm),
+                   float(lo), float(hi), out)
+    return out.reshape(shape)
+
+
+@numba.njit(cache=True)
+def _pieces_kernel(a, b, ref, c0, R, Dp, Dm, lo, hi, out):  # type: ignore[no-untyped-def]
+    n, N = a.shape
+    edges = np.empty(n + 2)
+    for i in range(N):
+        # breakpoints where some f_k(u) = a_k + b_k u changes sign, clipped, sorted
+        m = 0
+        edges[0] = lo
+        for k in range(n):
+            bk = b[k, i]
+            if bk != 0.0:
+                e = min(max(-a[k, i] / bk, lo), hi)
+                j = m + 1  # insertion sort into edges[1 : m + 2]
+                while j > 1 and edges[j - 1] > e:
+                    edges[j] = edges[j - 1]
+                    j -= 1
+                edges[j] = e
+                m += 1
+        edges[m + 1] = hi
+        best_u = lo
+        best_h = np.inf
+        for p in range(m + 1):
+            left = edges[p]
+            right = edges[p + 1]
+            mid = 0.5 * (left + right)
+            slope = 0.0
+            for k in range(n):
+                if a[k, i] + b[k, i] * mid > 0.0:  # the sign pattern of this piece
+                    slope += b[k, i] * Dp[k, i]
+                else:
+                    slope += b[k, i] * Dm[k, i]
+            u = min(max(ref[i] - slope / (2.0 * R), left), right)
+            h = c0[i] + R * (u - ref[i]) ** 2
+            for k in range(n):
+                f = a[k, i] + b[k, i] * u
+                if f > 0.0:
+                    h += f * Dp[k, i]
+                else:
+                    h += f * Dm[k, i]
+            if h < best_h:
+                best_h = h
+                best_u = u
+        out[i] = best_u
 
 
 def improve_by_search(
