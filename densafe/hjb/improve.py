@@ -13,6 +13,7 @@ monotone.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -85,8 +86,6 @@ def improve_affine_quadratic(
         ]
 
     Rinv = np.linalg.inv(R)
-    best = None
-    best_h = None
     cands: list[Array] = []
     for signs in itertools.product((True, False), repeat=n):
         D = np.stack([Dp[k] if signs[k] else Dm[k] for k in range(n)])
@@ -98,16 +97,18 @@ def improve_affine_quadratic(
         cands.append(np.broadcast_to(c, ref.shape))
     if current is not None:
         cands.append(current)
-    for u in cands:
+    return _best_of(cands, H)
+
+
+def _best_of(candidates: list[Array], H: Callable[[Array], Array]) -> Array:
+    """Node by node, the candidate input ``(m, *b)`` with the smallest ``H`` (first on ties)."""
+    best = np.array(candidates[0], dtype=float)
+    best_h = H(candidates[0])
+    for u in candidates[1:]:
         h = H(u)
-        if best is None:
-            best, best_h = np.array(u, dtype=float), h
-        else:
-            assert best_h is not None
-            better = h < best_h
-            best = np.where(better[None], u, best)
-            best_h = np.where(better, h, best_h)
-    assert best is not None
+        better = h < best_h
+        best = np.where(better[None], u, best)
+        best_h = np.where(better, h, best_h)
     return best
 
 
@@ -203,23 +204,15 @@ def improve_by_search(
     """
     batch = x.shape[1:]
     m = candidates.shape[1]
-    best = None
-    best_h = None
     trial: list[Array] = [
-        np.broadcast_to(c.reshape((m,) + (1,) * len(batch)), (m,) + batch) for c in candidates
+        np.ascontiguousarray(np.broadcast_to(c.reshape((m,) + (1,) * len(batch)), (m,) + batch))
+        for c in candidates
     ]
     if current is not None:
         trial.append(current)
-    for u in trial:
-        u = np.ascontiguousarray(u)
+
+    def H(u: Array) -> Array:
         c = np.asarray(cost(x, u), dtype=float)
-        h = upwind_hamiltonian(c, np.asarray(dynamics(x, u), dtype=float), Dp, Dm)
-        if best is None:
-            best, best_h = np.array(u, dtype=float), h
-        else:
-            assert best_h is not None
-            better = h < best_h
-            best = np.where(better[None], u, best)
-            best_h = np.where(better, h, best_h)
-    assert best is not None
-    return best
+        return upwind_hamiltonian(c, np.asarray(dynamics(x, u), dtype=float), Dp, Dm)
+
+    return _best_of(trial, H)
