@@ -128,18 +128,7 @@ def load_policy(path: str | os.PathLike[str]) -> GridPolicy:
     >>> u(np.array([-1.5, 0.0, 0.0, 0.0]))                    # doctest: +SKIP
     array([3.1])
     """
-    from densafe.io import load_npz
-    from densafe.synthesis import grid_from_axes
+    from densafe.synthesis import read_result_file
 
-    p = os.fspath(path)
-    if os.path.isdir(p):
-        p = os.path.join(p, "result.npz")
-    if not os.path.exists(p):
-        raise FileNotFoundError(f"no saved policy at {p}")
-    z = load_npz(p)
-    axes: list[np.ndarray] = []
-    while f"axis_{len(axes)}" in z:
-        axes.append(z[f"axis_{len(axes)}"])
-    if not axes or "policy" not in z:
-        raise ValueError(f"{p} holds no policy table with axis_0.. coordinates")
-    return GridPolicy(grid_from_axes(axes), z["policy"])
+    _, _, grid, table = read_result_file(os.fspath(path))
+    return GridPolicy(grid, table)

@@ -173,27 +173,38 @@ class SynthesisResult:
         return p
 
 
-def load(path: str | Path) -> SynthesisResult:
-    """Load a :class:`SynthesisResult` written by :meth:`SynthesisResult.save` (no pickle)."""
+def read_result_file(path: str | Path) -> tuple[Path, dict[str, NDArray[Any]], Grid, Array]:
+    """Open a saved result (a ``result.npz`` or its folder) without pickle.
+
+    Returns
+    -------
+    path, arrays, grid, policy
+        The file read, all its arrays, the grid of its ``axis_k`` coordinates, and the
+        policy table with shape ``(m, *grid.shape)``.
+    """
     p = Path(path)
     if p.is_dir():
         p = p / "result.npz"
     if not p.exists():
         raise FileNotFoundError(f"no saved result at {p}")
     z = load_npz(p)
-    side = p.with_suffix(".json")
-    meta = json.loads(side.read_text()) if side.exists() else {}
-    axes = []
-    k = 0
-    while f"axis_{k}" in z:
-        axes.append(z[f"axis_{k}"])
-        k += 1
-    if not axes:
-        raise ValueError(f"{p} has no axis_0: not a densafe result")
+    axes: list[NDArray[Any]] = []
+    while f"axis_{len(axes)}" in z:
+        axes.append(z[f"axis_{len(axes)}"])
+    if not axes or "policy" not in z:
+        raise ValueError(f"{p} holds no policy table with axis_0.. coordinates")
     grid = grid_from_axes(axes)
     pol = z["policy"]
     if pol.shape == grid.shape:
         pol = pol[None]
+    return p, z, grid, pol
+
+
+def load(path: str | Path) -> SynthesisResult:
+    """Load a :class:`SynthesisResult` written by :meth:`SynthesisResult.save` (no pickle)."""
+    p, z, grid, pol = read_result_file(path)
+    side = p.with_suffix(".json")
+    meta = json.loads(side.read_text()) if side.exists() else {}
     return SynthesisResult(
         grid=grid,
         value=z["value"],

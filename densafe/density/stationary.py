@@ -229,10 +229,7 @@ def _solve_transposed(grid: Grid, drift: Array, kappa: float, phi: Array, solver
         res = float(np.linalg.norm(Mt @ rho - b)) / max(float(np.linalg.norm(b)), 1e-300)
         return rho.reshape(grid.shape), {"solver": "direct", "residual": res}
     # the HJB step's own solver on the transposed stencil (an M-matrix too)
-    st = UpwindStencil(grid)
-    S = -st.slot_values(drift)
-    S[:, grid.ndim] += kappa
-    system = StencilSystem(S, grid.shape).transpose()
+    system = StencilSystem.from_drift(UpwindStencil(grid), drift, kappa).transpose()
     rho, info = solve_linear(system, b, settings=LinearSolverSettings(rtol=rtol, maxiter=5000))
     if not info.converged:
         raise RuntimeError(

@@ -60,6 +60,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
+from densafe.hjb.operator import UpwindStencil
+
 __all__ = ["LinearSolverSettings", "LinearSolveInfo", "StencilSystem", "solve_linear"]
 
 Array = NDArray[np.float64]
@@ -487,6 +489,13 @@ class StencilSystem:
             raise ValueError(f"`S` must have shape (prod(shape), 2n+1), got {self.S.shape}")
         self._ilu: dict[str, _ILU0] = {}
         self.diagonal = np.ascontiguousarray(self.S[:, self.nd])
+
+    @classmethod
+    def from_drift(cls, stencil: UpwindStencil, drift: Array, kappa: float) -> StencilSystem:
+        """``kappa I - A_u`` for the closed-loop ``drift`` (n, *grid.shape) on ``stencil``."""
+        S = -stencil.slot_values(drift)
+        S[:, stencil.grid.ndim] += kappa
+        return cls(S, stencil.grid.shape)
 
     @property
     def size(self) -> int:

@@ -178,9 +178,7 @@ class _Evaluator:
         self.stencil = UpwindStencil(grid)
 
     def system(self, drift: Array) -> StencilSystem:
-        S = -self.stencil.slot_values(drift)
-        S[:, self.grid.ndim] += self.kappa
-        return StencilSystem(S, self.grid.shape)
+        return StencilSystem.from_drift(self.stencil, drift, self.kappa)
 
     def solve(
         self, drift: Array, rhs: Array, V0: Array | None, rtol: float | None = None
