@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -18,8 +19,16 @@ MAX_DIM = 6
 class Grid:
     """A uniform lattice on the box ``[lo, hi]`` in 1 to 6 dimensions.
 
-    Nodes include both ends of every axis: axis ``k`` has ``shape[k]`` nodes
-    ``lo[k] + i * spacing[k]``, ``spacing[k] = (hi[k] - lo[k]) / (shape[k] - 1)``.
+    A bounded axis ``k`` has ``shape[k]`` nodes ``lo[k] + i * spacing[k]`` that include
+    both ends, ``spacing[k] = (hi[k] - lo[k]) / (shape[k] - 1)``.
+
+    A **periodic** axis (an angle, say) has period ``hi[k] - lo[k]``: the point ``hi[k]`` is
+    identified with ``lo[k]`` and is *not* a node. Its ``shape[k]`` nodes are
+    ``lo[k] + i * spacing[k]``, ``i = 0 .. shape[k] - 1``, with
+    ``spacing[k] = (hi[k] - lo[k]) / shape[k]``; node ``shape[k] - 1`` and node ``0`` are
+    neighbours across the seam. States on a periodic axis are wrapped into
+    ``[lo[k], hi[k])`` (:meth:`wrap`) before any lookup.
+
     Fields on the grid are arrays of shape ``grid.shape`` indexed ``[i_0, ..., i_{n-1}]``
     (C order, so the last axis has stride 1 in the flattened vector).
 
@@ -28,7 +37,9 @@ class Grid:
     lo, hi : array_like, shape (n,)
         Lower and upper corners; ``lo < hi`` on every axis.
     shape : sequence of int, length n
-        Nodes per axis, each at least 2.
+        Nodes per axis, each at least 2 (at least 3 on a periodic axis).
+    periodic : bool or sequence of bool, length n, optional
+        Which axes wrap around (default: none). One bool applies to every axis.
 
     Examples
     --------
@@ -37,14 +48,24 @@ class Grid:
     array([1. , 0.5])
     >>> g.size
     15
+    >>> h = Grid(lo=[0.0], hi=[2 * np.pi], shape=(8,), periodic=[True])
+    >>> float(h.spacing[0]) == np.pi / 4, h.axes[0].size
+    (True, 8)
     """
 
     lo: NDArray[np.float64]
     hi: NDArray[np.float64]
     shape: tuple[int, ...]
+    periodic: tuple[bool, ...] = field(default=())
     spacing: NDArray[np.float64] = field(init=False)
 
-    def __init__(self, lo: ArrayLike, hi: ArrayLike, shape: Sequence[int]) -> None:
+    def __init__(
+        self,
+        lo: ArrayLike,
+        hi: ArrayLike,
+        shape: Sequence[int],
+        periodic: bool | Sequence[bool] | None = None,
+    ) -> None:
         lo_a = np.atleast_1d(np.asarray(lo, dtype=float))
         hi_a = np.atleast_1d(np.asarray(hi, dtype=float))
         if lo_a.ndim != 1 or not 1 <= lo_a.size <= MAX_DIM:
@@ -68,17 +89,70 @@ class Grid:
             raise ValueError(f"`shape` must have {lo_a.size} entries (one per axis), got {shape_t}")
         if any(s < 2 for s in shape_t):
             raise ValueError(f"`shape` needs at least 2 nodes per axis, got {shape_t}")
+        per = _as_periodic(periodic, lo_a.size)
+        if any(p and s < 3 for p, s in zip(per, shape_t, strict=True)):
+            raise ValueError(f"`shape` needs at least 3 nodes on a periodic axis, got {shape_t}")
         lo_a.setflags(write=False)
         hi_a.setflags(write=False)
-        spacing = (hi_a - lo_a) / (np.asarray(shape_t, dtype=float) - 1.0)
+        cells = np.asarray(shape_t, dtype=float) - 1.0 + np.asarray(per, dtype=float)
+        spacing = (hi_a - lo_a) / cells
         spacing.setflags(write=False)
         object.__setattr__(self, "lo", lo_a)
         object.__setattr__(self, "hi", hi_a)
         object.__setattr__(self, "shape", shape_t)
+        object.__setattr__(self, "periodic", per)
         object.__setattr__(self, "spacing", spacing)
 
     def __repr__(self) -> str:
-        return f"Grid(lo={self.lo.tolist()}, hi={self.hi.tolist()}, shape={self.shape})"
+        tail = f", periodic={list(self.periodic)}" if any(self.periodic) else ""
+        return f"Grid(lo={self.lo.tolist()}, hi={self.hi.tolist()}, shape={self.shape}{tail})"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Grid):
+            return NotImplemented
+        return (self.shape == other.shape and self.periodic == other.periodic
+                and bool(np.array_equal(self.lo, other.lo))
+                and bool(np.array_equal(self.hi, other.hi)))
+
+    def __hash__(self) -> int:
+        return hash((self.shape, self.periodic, tuple(self.lo), tuple(self.hi)))
+
+    @property
+    def any_periodic(self) -> bool:
+        """Whether some axis wraps around."""
+        return any(self.periodic)
+
+    @property
+    def period(self) -> NDArray[np.float64]:
+        """``hi - lo`` on periodic axes, ``inf`` on bounded ones."""
+        return np.where(np.asarray(self.periodic, dtype=bool), self.hi - self.lo, np.inf)
+
+    def wrap(self, x: ArrayLike) -> NDArray[np.float64]:
+        """States ``x`` (shape ``(n, ...)``) with periodic coordinates mapped into ``[lo, hi)``.
+
+        Bounded coordinates are returned unchanged (a copy); non-finite values stay
+        non-finite.
+        """
+        xa = np.array(self._states(x, "x"), dtype=float, copy=True)
+        for k in range(self.ndim):
+            if self.periodic[k]:
+                L = self.hi[k] - self.lo[k]
+                y = np.mod(xa[k] - self.lo[k], L)
+                # mod can round up to exactly L for tiny negative inputs
+                xa[k] = self.lo[k] + np.where(y >= L, 0.0, y)
+        return xa
+
+    def difference(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+        """``x - y`` (state-first), taken the short way round on periodic axes."""
+        d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
+        if not self.any_periodic:
+            return d
+        d = np.array(d, copy=True)
+        for k in range(self.ndim):
+            if self.periodic[k]:
+                L = self.hi[k] - self.lo[k]
+                d[k] = d[k] - L * np.round(d[k] / L)
+        return d
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -88,8 +162,8 @@ class Grid:
 
     @property
     def size(self) -> int:
-        """Number of nodes."""
-        return int(np.prod(self.shape))
+        """Number of nodes (a Python int: no overflow however large the grid)."""
+        return math.prod(self.shape)
 
     @property
     def cell_volume(self) -> float:
@@ -118,19 +192,31 @@ class Grid:
         return np.stack(np.meshgrid(*self.axes, indexing="ij"), axis=0)
 
     def contains(self, x: ArrayLike) -> NDArray[np.bool_]:
-        """Whether states ``x`` (shape ``(n, ...)``) lie in the closed box."""
+        """Whether states ``x`` (shape ``(n, ...)``) lie in the closed box.
+
+        Periodic axes impose no bound (any finite value is inside); non-finite states are
+        never inside.
+        """
         xa = self._states(x, "x")
-        lo = self.lo.reshape((-1,) + (1,) * (xa.ndim - 1))
-        hi = self.hi.reshape((-1,) + (1,) * (xa.ndim - 1))
-        return np.all((xa >= lo) & (xa <= hi), axis=0)
+        inside = np.all(np.isfinite(xa), axis=0)
+        for k in range(self.ndim):
+            if not self.periodic[k]:
+                inside &= (xa[k] >= self.lo[k]) & (xa[k] <= self.hi[k])
+        return np.asarray(inside)
 
     def nearest_index(self, x: ArrayLike) -> tuple[NDArray[np.intp], ...]:
-        """Index tuple of the node nearest to each state ``x`` (shape ``(n, ...)``), clamped."""
+        """Index tuple of the node nearest to each state ``x`` (shape ``(n, ...)``).
+
+        Clamped on bounded axes, wrapped on periodic ones.
+        """
         xa = self._states(x, "x")
         idx = []
         for k in range(self.ndim):
             i = np.rint((xa[k] - self.lo[k]) / self.spacing[k]).astype(np.intp)
-            idx.append(np.clip(i, 0, self.shape[k] - 1))
+            if self.periodic[k]:
+                idx.append(np.mod(i, self.shape[k]))
+            else:
+                idx.append(np.clip(i, 0, self.shape[k] - 1))
         return tuple(idx)
 
     # ------------------------------------------------------------ interpolation
@@ -147,7 +233,9 @@ class Grid:
         Returns
         -------
         ndarray, shape ``x.shape[1:]`` or ``(c, *x.shape[1:])``
-            States outside the box take the value at the nearest point of the box.
+            On bounded axes, states outside the box take the value at the nearest point of
+            the box; periodic axes wrap (the cell between the last node and ``hi`` blends
+            the last node with node 0). A state with a NaN coordinate gives NaN.
         """
         v = np.asarray(values, dtype=float)
         single = v.shape == self.shape
@@ -162,12 +250,20 @@ class Grid:
         pts = np.ascontiguousarray(xa.reshape(self.ndim, -1))
         flat = np.ascontiguousarray(v.reshape(v.shape[0], -1))
         out = np.empty((v.shape[0], pts.shape[1]))
-        _interp_kernel(
-            flat, pts, self.lo, self.spacing, np.asarray(self.shape, dtype=np.int64),
-            np.asarray(self.strides, dtype=np.int64), out,
-        )
+        _interp_kernel(flat, pts, *self.kernel_constants(), out)
         res: NDArray[np.float64] = out.reshape((v.shape[0],) + batch)
         return res[0] if single else res
+
+    def kernel_constants(
+        self,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64],
+               NDArray[np.bool_]]:
+        """``(lo, spacing, shape, strides, periodic)`` as the arrays compiled kernels take."""
+        return (
+            np.ascontiguousarray(self.lo), np.ascontiguousarray(self.spacing),
+            np.asarray(self.shape, dtype=np.int64), np.asarray(self.strides, dtype=np.int64),
+            np.asarray(self.periodic, dtype=np.bool_),
+        )
 
     def _states(self, x: ArrayLike, name: str) -> NDArray[np.float64]:
         xa = np.asarray(x, dtype=float)
@@ -179,48 +275,85 @@ class Grid:
         return xa
 
 
+def _as_periodic(periodic: bool | Sequence[bool] | None, n: int) -> tuple[bool, ...]:
+    if periodic is None:
+        return (False,) * n
+    if isinstance(periodic, bool | np.bool_):
+        return (bool(periodic),) * n
+    try:
+        per = tuple(periodic)
+    except TypeError as err:
+        raise ValueError(f"`periodic` must be a bool or {n} bools, got {periodic!r}") from err
+    if len(per) != n or not all(isinstance(p, bool | np.bool_) for p in per):
+        raise ValueError(f"`periodic` must be a bool or {n} bools (one per axis), got {periodic!r}")
+    return tuple(bool(p) for p in per)
+
+
 @numba.njit(cache=True)
-def _interp_kernel(values, pts, lo, dx, shape, strides, out):  # type: ignore[no-untyped-def]
-    # serial on purpose: the batches here are small to medium, and a threaded kernel that
-    # waits for busy cores costs far more than it saves on a shared two-core machine
-    n = pts.shape[0]
-    nq = pts.shape[1]
+def interp_point(values, x, lo, dx, shape, strides, periodic, out, q):  # type: ignore[no-untyped-def]
+    """Multilinear interpolation of ``values`` (c, N) at one state ``x`` (n,) into ``out[:, q]``.
+
+    The one interpolation kernel of the package (grid fields, runtime policies, simulation).
+    Bounded axes clamp to the box; periodic axes wrap; a NaN coordinate gives NaN.
+    """
+    n = x.shape[0]
     nc = values.shape[0]
     ncorner = 1 << n
     frac = np.empty(n)
+    step = np.empty(n, np.int64)
     w = np.empty(ncorner)
     off = np.empty(ncorner, np.int64)
-    for q in range(nq):
-        base = 0
-        bad = False
-        for k in range(n):
-            t = (pts[k, q] - lo[k]) / dx[k]
-            if np.isnan(t):
-                bad = True
+    base = 0
+    for k in range(n):
+        t = (x[k] - lo[k]) / dx[k]
+        if np.isnan(t):
+            for c in range(nc):
+                out[c, q] = np.nan
+            return
+        nk = shape[k]
+        if periodic[k]:
+            if not np.isfinite(t):
+                for c in range(nc):
+                    out[c, q] = np.nan
+                return
+            t = t - nk * np.floor(t / nk)
+            if t >= nk:
                 t = 0.0
-            top = shape[k] - 1
+            i = int(t)
+            if i > nk - 1:
+                i = nk - 1
+            frac[k] = t - i
+            # the neighbour above the last node is node 0, across the seam
+            step[k] = strides[k] if i < nk - 1 else -(nk - 1) * strides[k]
+        else:
+            top = nk - 1
             t = min(max(t, 0.0), float(top))
             i = min(int(t), top - 1)
             frac[k] = t - i
-            base += i * strides[k]
-        if bad:  # a NaN state gives NaN, never a silently clamped value
-            for c in range(nc):
-                out[c, q] = np.nan
-            continue
-        # corner weights and offsets by doubling: 2 + 4 + ... + 2^n products
-        w[0] = 1.0
-        off[0] = base
-        cnt = 1
-        for k in range(n):
-            fk = frac[k]
-            sk = strides[k]
-            for j in range(cnt):
-                w[j + cnt] = w[j] * fk
-                off[j + cnt] = off[j] + sk
-                w[j] *= 1.0 - fk
-            cnt *= 2
-        for c in range(nc):
-            acc = 0.0
-            for j in range(ncorner):
-                acc += w[j] * values[c, off[j]]
-            out[c, q] = acc
+            step[k] = strides[k]
+        base += i * strides[k]
+    # corner weights and offsets by doubling: 2 + 4 + ... + 2^n products
+    w[0] = 1.0
+    off[0] = base
+    cnt = 1
+    for k in range(n):
+        fk = frac[k]
+        sk = step[k]
+        for j in range(cnt):
+            w[j + cnt] = w[j] * fk
+            off[j + cnt] = off[j] + sk
+            w[j] *= 1.0 - fk
+        cnt *= 2
+    for c in range(nc):
+        acc = 0.0
+        for j in range(ncorner):
+            acc += w[j] * values[c, off[j]]
+        out[c, q] = acc
+
+
+@numba.njit(cache=True)
+def _interp_kernel(values, pts, lo, dx, shape, strides, periodic, out):  # type: ignore[no-untyped-def]
+    # serial on purpose: the batches here are small to medium, and a threaded kernel that
+    # waits for busy cores costs far more than it saves on a shared two-core machine
+    for q in range(pts.shape[1]):
+        interp_point(values, pts[:, q], lo, dx, shape, strides, periodic, out, q)
