@@ -10,9 +10,9 @@ from densafe.density import DensityResult, stationary_density
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings, HJBSolution, LinearSolverSettings, evaluate_policy, solve_hjb
 from densafe.policy import GridPolicy, load_policy
-from densafe.problem import ControlAffine, QuadraticCost
+from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem
 from densafe.supply import Gaussian, Mixture, SampleSupply, TruncatedGaussian
-from densafe.synthesis import SafeControlProblem, SynthesisResult, load, synthesize
+from densafe.synthesis import SynthesisResult, load, synthesize
 
 __all__ = [
     "ControlAffine",

@@ -9,8 +9,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-__all__ = ["atomic_savez", "atomic_write_text", "atomic_write_json", "load_npz"]
+from densafe.grid import Grid
+
+__all__ = [
+    "atomic_savez", "atomic_write_text", "atomic_write_json", "load_npz", "read_result_file",
+    "grid_from_axes",
+]
 
 
 def _atomic(path: Path, write: Any, mode: str) -> None:
@@ -65,3 +71,56 @@ def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """Load every array of an ``.npz`` file with ``allow_pickle=False``."""
     with np.load(Path(path), allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
+
+
+def read_result_file(
+    path: str | Path,
+) -> tuple[Path, dict[str, NDArray[Any]], Grid, NDArray[np.float64]]:
+    """Open a saved result (a ``result.npz`` or its folder) without pickle.
+
+    Returns
+    -------
+    path, arrays, grid, policy
+        The file read, all its arrays, the grid of its ``axis_k`` coordinates, and the
+        policy table with shape ``(m, *grid.shape)``.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "result.npz"
+    if not p.exists():
+        raise FileNotFoundError(f"no saved result at {p}")
+    z = load_npz(p)
+    axes: list[NDArray[Any]] = []
+    while f"axis_{len(axes)}" in z:
+        axes.append(z[f"axis_{len(axes)}"])
+    if not axes or "policy" not in z:
+        raise ValueError(f"{p} holds no policy table with axis_0.. coordinates")
+    periodic = None
+    if "periodic" in z:
+        per = np.asarray(z["periodic"])
+        if per.shape != (len(axes),) or per.dtype != bool:
+            raise ValueError(f"{p}: `periodic` must hold one bool per axis, got {per!r}")
+        periodic = [bool(v) for v in per]
+    grid = grid_from_axes(axes, periodic)
+    pol = z["policy"]
+    if pol.shape == grid.shape:
+        pol = pol[None]
+    return p, z, grid, pol
+
+
+def grid_from_axes(
+    axes: list[NDArray[Any]], periodic: list[bool] | None = None
+) -> Grid:
+    """The :class:`Grid` whose node coordinates these are (checked to be uniform).
+
+    On a periodic axis the nodes stop one spacing short of ``hi`` (``hi`` is identified
+    with ``lo``), so ``hi = axis[-1] + spacing`` there.
+    """
+    per = [False] * len(axes) if periodic is None else list(periodic)
+    for k, a in enumerate(axes):
+        if a.ndim != 1 or a.size < 2 or not np.allclose(np.diff(a), a[1] - a[0], rtol=1e-9):
+            raise ValueError(f"axis_{k} is not a uniform 1-D coordinate array")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"axis_{k} holds non-finite coordinates")
+    hi = [a[-1] + (a[1] - a[0]) if p else a[-1] for a, p in zip(axes, per, strict=True)]
+    return Grid([a[0] for a in axes], hi, [a.size for a in axes], periodic=per)

@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
+from densafe.io import read_result_file
 
 __all__ = ["GridPolicy", "load_policy"]
 
@@ -128,7 +129,5 @@ def load_policy(path: str | os.PathLike[str]) -> GridPolicy:
     >>> u(np.array([-1.5, 0.0, 0.0, 0.0]))                    # doctest: +SKIP
     array([3.1])
     """
-    from densafe.synthesis import read_result_file
-
     _, _, grid, table = read_result_file(os.fspath(path))
     return GridPolicy(grid, table)

@@ -13,14 +13,19 @@ exact policy-improvement step: :class:`ControlAffine` dynamics ``f(x) + g(x) u``
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["ControlAffine", "QuadraticCost", "Dynamics", "Cost", "as_input_box"]
+from densafe.grid import Grid
+from densafe.supply import Supply
+
+__all__ = [
+    "ControlAffine", "QuadraticCost", "Dynamics", "Cost", "SafeControlProblem", "as_input_box",
+]
 
 Array = NDArray[np.float64]
 
@@ -153,3 +158,60 @@ def as_input_box(u_lo: ArrayLike, u_hi: ArrayLike) -> tuple[Array, Array]:
         k = int(np.argmax(lo > hi))
         raise ValueError(f"`u_lo` must not exceed `u_hi`; input {k}: {lo[k]} > {hi[k]}")
     return lo, hi
+
+
+@dataclass(frozen=True)
+class SafeControlProblem:
+    """The constrained problem (14)-(15): dynamics, cost, discount, inputs, danger, supply.
+
+    Parameters
+    ----------
+    dynamics : callable
+        ``F(x, u)``, state-first.
+    cost : callable
+        ``C(x, u)``.
+    kappa : float
+        Discount, ``> 0``.
+    u_lo, u_hi : array_like, shape (m,)
+    danger : callable
+        ``danger(x) -> bool`` state-first, the danger set ``X_d`` (with any safety margin
+        the user wants on the grid).
+    supply : Supply
+        ``phi_+``.
+    parameters : mapping
+        JSON-able description written beside saved results.
+    distance : callable, optional
+        A signed distance to ``X_d``, ``distance(x) -> float`` state-first, negative inside
+        (``danger(x)`` must equal ``distance(x) < 0``). Verification reports clearance
+        with it.
+    """
+
+    dynamics: Dynamics
+    cost: Cost
+    kappa: float
+    u_lo: Array
+    u_hi: Array
+    danger: Callable[[Array], NDArray[np.bool_]]
+    supply: Supply
+    parameters: Mapping[str, Any] = field(default_factory=dict)
+    distance: Callable[[Array], Array] | None = None
+
+    def __post_init__(self) -> None:
+        k = float(self.kappa)
+        if not np.isfinite(k) or k <= 0:
+            raise ValueError(f"`kappa` must be positive and finite, got {self.kappa}")
+        lo, hi = as_input_box(self.u_lo, self.u_hi)
+        object.__setattr__(self, "u_lo", lo)
+        object.__setattr__(self, "u_hi", hi)
+        if not callable(self.danger):
+            raise ValueError("`danger` must be callable as danger(x) -> bool")
+        if not isinstance(self.supply, Supply):
+            raise ValueError("`supply` must be a densafe.supply.Supply")
+        if self.distance is not None and not callable(self.distance):
+            raise ValueError("`distance` must be callable as distance(x) -> float, or None")
+
+    def danger_mask(self, grid: Grid) -> NDArray[np.bool_]:
+        d = np.asarray(self.danger(grid.points()))
+        if d.shape != grid.shape or d.dtype != bool:
+            raise ValueError(f"`danger(x)` must return a bool array of shape {grid.shape}")
+        return d

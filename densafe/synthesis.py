@@ -36,66 +36,16 @@ from densafe.density import stationary_density
 from densafe.density.kde import kde_on_grid
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings, solve_hjb
-from densafe.io import atomic_savez, atomic_write_json, load_npz
+from densafe.io import atomic_savez, atomic_write_json, grid_from_axes, load_npz, read_result_file
 from densafe.policy import GridPolicy
-from densafe.problem import Cost, Dynamics, as_input_box
-from densafe.supply import Supply
+from densafe.problem import SafeControlProblem
 
-__all__ = ["SafeControlProblem", "SynthesisResult", "synthesize", "load"]
+__all__ = ["SafeControlProblem", "SynthesisResult", "synthesize", "load", "read_result_file",
+           "grid_from_axes"]
 
 Array = NDArray[np.float64]
 DENSITY_METHODS = ("kde", "adjoint", "characteristics")
 CHECKPOINT = "checkpoint"
-
-
-@dataclass(frozen=True)
-class SafeControlProblem:
-    """The constrained problem (14)-(15): dynamics, cost, discount, inputs, danger, supply.
-
-    Parameters
-    ----------
-    dynamics : callable
-        ``F(x, u)``, state-first.
-    cost : callable
-        ``C(x, u)``.
-    kappa : float
-        Discount, ``> 0``.
-    u_lo, u_hi : array_like, shape (m,)
-    danger : callable
-        ``danger(x) -> bool`` state-first, the danger set ``X_d`` (with any safety margin
-        the user wants on the grid).
-    supply : Supply
-        ``phi_+``.
-    parameters : mapping
-        JSON-able description written beside saved results.
-    """
-
-    dynamics: Dynamics
-    cost: Cost
-    kappa: float
-    u_lo: Array
-    u_hi: Array
-    danger: Callable[[Array], NDArray[np.bool_]]
-    supply: Supply
-    parameters: Mapping[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        k = float(self.kappa)
-        if not np.isfinite(k) or k <= 0:
-            raise ValueError(f"`kappa` must be positive and finite, got {self.kappa}")
-        lo, hi = as_input_box(self.u_lo, self.u_hi)
-        object.__setattr__(self, "u_lo", lo)
-        object.__setattr__(self, "u_hi", hi)
-        if not callable(self.danger):
-            raise ValueError("`danger` must be callable as danger(x) -> bool")
-        if not isinstance(self.supply, Supply):
-            raise ValueError("`supply` must be a densafe.supply.Supply")
-
-    def danger_mask(self, grid: Grid) -> NDArray[np.bool_]:
-        d = np.asarray(self.danger(grid.points()))
-        if d.shape != grid.shape or d.dtype != bool:
-            raise ValueError(f"`danger(x)` must return a bool array of shape {grid.shape}")
-        return d
 
 
 @dataclass
@@ -149,16 +99,17 @@ class SynthesisResult:
     def save(self, path: str | Path) -> Path:
         """Write ``path`` (.npz, no pickle) and its JSON sidecar ``path.with_suffix('.json')``.
 
-        The npz holds ``axis_0 .. axis_{n-1}``, ``value``, ``policy`` (grid-shaped when
-        there is one input), ``density``, ``sigma`` and ``danger``.
+        The npz holds ``axis_0 .. axis_{n-1}`` (the node coordinates), ``periodic`` (one
+        bool per axis), ``value``, ``policy`` of shape ``(m, *grid.shape)``, ``density``,
+        ``sigma`` and ``danger``.
         """
         p = Path(path)
         if p.suffix != ".npz":
             p = p.with_suffix(".npz")
-        pol = self.policy[0] if self.policy.shape[0] == 1 else self.policy
         axes = {f"axis_{k}": a for k, a in enumerate(self.grid.axes)}
-        atomic_savez(p, value=self.value, policy=pol, density=self.density, sigma=self.sigma,
-                     danger=self.danger, **axes)
+        atomic_savez(p, value=self.value, policy=self.policy, density=self.density,
+                     sigma=self.sigma, danger=self.danger,
+                     periodic=np.asarray(self.grid.periodic, dtype=bool), **axes)
         meta = {
             "format": "densafe.SynthesisResult/1",
             "converged": self.converged,
@@ -171,33 +122,6 @@ class SynthesisResult:
         }
         atomic_write_json(p.with_suffix(".json"), meta)
         return p
-
-
-def read_result_file(path: str | Path) -> tuple[Path, dict[str, NDArray[Any]], Grid, Array]:
-    """Open a saved result (a ``result.npz`` or its folder) without pickle.
-
-    Returns
-    -------
-    path, arrays, grid, policy
-        The file read, all its arrays, the grid of its ``axis_k`` coordinates, and the
-        policy table with shape ``(m, *grid.shape)``.
-    """
-    p = Path(path)
-    if p.is_dir():
-        p = p / "result.npz"
-    if not p.exists():
-        raise FileNotFoundError(f"no saved result at {p}")
-    z = load_npz(p)
-    axes: list[NDArray[Any]] = []
-    while f"axis_{len(axes)}" in z:
-        axes.append(z[f"axis_{len(axes)}"])
-    if not axes or "policy" not in z:
-        raise ValueError(f"{p} holds no policy table with axis_0.. coordinates")
-    grid = grid_from_axes(axes)
-    pol = z["policy"]
-    if pol.shape == grid.shape:
-        pol = pol[None]
-    return p, z, grid, pol
 
 
 def load(path: str | Path) -> SynthesisResult:
@@ -218,14 +142,6 @@ def load(path: str | Path) -> SynthesisResult:
         timings=dict(meta.get("timings", {})),
         parameters=dict(meta.get("parameters", {})),
     )
-
-
-def grid_from_axes(axes: list[Array]) -> Grid:
-    """The :class:`Grid` whose axes these are (checked to be uniform)."""
-    for k, a in enumerate(axes):
-        if a.ndim != 1 or a.size < 2 or not np.allclose(np.diff(a), a[1] - a[0], rtol=1e-9):
-            raise ValueError(f"axis_{k} is not a uniform 1-D coordinate array")
-    return Grid([a[0] for a in axes], [a[-1] for a in axes], [a.size for a in axes])
 
 
 # --------------------------------------------------------------------------- Algorithm 1
