@@ -12,7 +12,7 @@ from densafe.hjb import HJBSettings, HJBSolution, LinearSolverSettings, evaluate
 from densafe.policy import GridPolicy, load_policy
 from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem
 from densafe.supply import Gaussian, Mixture, SampleSupply, TruncatedGaussian
-from densafe.synthesis import SynthesisResult, load, synthesize
+from densafe.synthesis import SynthesisResult, SynthesisSettings, load, synthesize
 
 __all__ = [
     "ControlAffine",
@@ -28,6 +28,7 @@ __all__ = [
     "SafeControlProblem",
     "SampleSupply",
     "SynthesisResult",
+    "SynthesisSettings",
     "TruncatedGaussian",
     "evaluate_policy",
     "load",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -15,14 +16,23 @@ from densafe.grid import Grid
 
 __all__ = [
     "atomic_savez", "atomic_write_text", "atomic_write_json", "load_npz", "read_result_file",
+    "remove_orphans",
     "grid_from_axes",
 ]
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic(path: Path, write: Any, mode: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
     try:
+        # mkstemp makes the file 0600; a result file gets the user's normal permissions
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, mode) as fh:
             write(fh)
             fh.flush()
@@ -32,6 +42,30 @@ def _atomic(path: Path, write: Any, mode: str) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+TMP_SUFFIX = ".tmp"
+
+
+def remove_orphans(folder: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporary files an interrupted atomic write left in ``folder``.
+
+    Only names of the form ``.NAME.XXXX.tmp`` (this module's own temporaries) are
+    removed. Call it while holding the folder (no other writer running). Returns the
+    removed paths.
+    """
+    d = Path(folder)
+    removed: list[Path] = []
+    if not d.is_dir():
+        return removed
+    for p in d.glob(f".*{TMP_SUFFIX}"):
+        if p.is_file():
+            try:
+                p.unlink()
+                removed.append(p)
+            except FileNotFoundError:
+                pass
+    return removed
 
 
 def atomic_savez(path: str | os.PathLike[str], **arrays: Any) -> Path:
@@ -69,8 +103,15 @@ def _json_default(o: Any) -> Any:
 
 def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """Load every array of an ``.npz`` file with ``allow_pickle=False``."""
-    with np.load(Path(path), allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as err:
+        # truncated, empty, foreign or pickled content: one clear line naming the file
+        raise ValueError(f"{p}: not a readable .npz file ({type(err).__name__}: {err})") from err
 
 
 def read_result_file(

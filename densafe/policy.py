@@ -9,119 +9,195 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from densafe.grid import Grid
+from densafe.grid import Grid, interp_point
 from densafe.io import read_result_file
 
-__all__ = ["GridPolicy", "load_policy"]
+__all__ = ["GridPolicy", "load_policy", "OUTSIDE_MODES"]
 
 Array = NDArray[np.float64]
+
+#: What a :class:`GridPolicy` does with a state outside the grid's box.
+OUTSIDE_MODES = ("clamp", "nan", "raise")
 
 
 @dataclass(frozen=True, eq=False)
 class GridPolicy:
     """A feedback law ``u(x)`` given by a table on grid nodes, multilinear in between.
 
-    States outside the grid's box use the value at the nearest point of the box (clamped).
-
     Parameters
     ----------
     grid : Grid
     table : ndarray, shape ``(m, *grid.shape)``
         The input at every node.
+    outside : {"clamp", "nan", "raise"}
+        What a state outside the grid's box gets (periodic axes never leave the box: the
+        state is wrapped first):
+
+        - ``"clamp"`` (default): the input at the nearest point of the box;
+        - ``"nan"``: NaN inputs, so that the caller's own check fires;
+        - ``"raise"``: a ValueError naming the state and the axis.
+
+        A non-finite state (NaN or +-inf) is never a normal input: it gives NaN under
+        ``"clamp"`` and ``"nan"`` and raises under ``"raise"``.
 
     Notes
     -----
     Calls are state-first like the dynamics: ``x`` of shape ``(n,)`` gives ``(m,)``;
-    ``x`` of shape ``(n, *b)`` gives ``(m, *b)``.
+    ``x`` of shape ``(n, *b)`` gives ``(m, *b)``. :meth:`contains` tells whether states
+    lie in the box.
     """
 
     grid: Grid
     table: Array
+    outside: str = "clamp"
     _flat: Array = field(init=False, repr=False)
-    _consts: tuple[Array, Array, NDArray[np.int64], NDArray[np.int64]] = field(
-        init=False, repr=False
+    _consts: tuple[Array, Array, NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]] = (
+        field(init=False, repr=False)
     )
+    _bounds: tuple[Array, Array] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.grid, Grid):
+            raise TypeError(f"`grid` must be a densafe.Grid, got {type(self.grid).__name__}")
         t = np.asarray(self.table, dtype=float)
         if t.shape == self.grid.shape:
             t = t[None]
-        if t.shape[1:] != self.grid.shape:
+        if t.ndim != self.grid.ndim + 1 or t.shape[1:] != self.grid.shape:
             raise ValueError(
                 f"`table` must have shape (m, *{self.grid.shape}), got {np.shape(self.table)}"
             )
         if not np.all(np.isfinite(t)):
             raise ValueError("`table` must be finite")
+        if self.outside not in OUTSIDE_MODES:
+            raise ValueError(f"`outside` must be one of {OUTSIDE_MODES}, got {self.outside!r}")
         t = np.ascontiguousarray(t)
         t.setflags(write=False)
         object.__setattr__(self, "table", t)
         object.__setattr__(self, "_flat", t.reshape(t.shape[0], -1))
-        g = self.grid
-        object.__setattr__(self, "_consts", (
-            np.ascontiguousarray(g.lo), np.ascontiguousarray(g.spacing),
-            np.asarray(g.shape, dtype=np.int64), np.asarray(g.strides, dtype=np.int64),
-        ))
+        object.__setattr__(self, "_consts", self.grid.kernel_constants())
+        per = np.asarray(self.grid.periodic, dtype=bool)
+        # bounds tested per axis; periodic axes are unbounded
+        object.__setattr__(self, "_bounds", (np.where(per, -np.inf, self.grid.lo),
+                                             np.where(per, np.inf, self.grid.hi)))
 
     @property
     def n_inputs(self) -> int:
         return int(self.table.shape[0])
 
-    def __call__(self, x: ArrayLike) -> Array:
+    def with_outside(self, outside: str) -> GridPolicy:
+        """The same table with another out-of-grid behaviour."""
+        return GridPolicy(self.grid, self.table, outside)
+
+    def contains(self, x: ArrayLike) -> NDArray[np.bool_] | bool:
+        """Whether states ``x`` (``(n,)`` or ``(n, *b)``) lie in the grid's box (finite)."""
         xa = np.asarray(x, dtype=float)
         if xa.shape == (self.grid.ndim,):
+            return bool(self.grid.contains(xa[:, None])[0])
+        return self.grid.contains(xa)
+
+    def __call__(self, x: ArrayLike) -> Array:
+        xa = np.asarray(x, dtype=float)
+        lo, dx, shape, strides, per = self._consts
+        blo, bhi = self._bounds
+        mode = OUTSIDE_MODES.index(self.outside)
+        if xa.shape == (self.grid.ndim,):
             # one state: a dedicated compiled path, a few microseconds per call
-            out = np.empty(self._flat.shape[0])
-            lo, dx, shape, strides = self._consts
-            _interp_one(self._flat, xa, lo, dx, shape, strides, out)
-            return out
-        return self.grid.interpolate(self.table, xa)
+            out = np.empty((self._flat.shape[0], 1))
+            bad = _eval_one(self._flat, xa, lo, dx, shape, strides, per, blo, bhi, mode, out)
+            if bad >= 0:
+                self._raise(xa, bad)
+            return out[:, 0]
+        if xa.ndim == 0 or xa.shape[0] != self.grid.ndim:
+            raise ValueError(
+                f"`x` must have shape ({self.grid.ndim},) or ({self.grid.ndim}, ...), "
+                f"got {xa.shape}"
+            )
+        batch = xa.shape[1:]
+        pts = np.ascontiguousarray(xa.reshape(self.grid.ndim, -1))
+        out = np.empty((self._flat.shape[0], pts.shape[1]))
+        bad_q = _eval_many(self._flat, pts, lo, dx, shape, strides, per, blo, bhi, mode, out)
+        if bad_q >= 0:
+            self._raise(pts[:, bad_q], -1)
+        return out.reshape((self._flat.shape[0],) + batch)
+
+    def _raise(self, state: Array, axis: int) -> None:
+        st = np.array2string(np.asarray(state), precision=6)
+        if not np.all(np.isfinite(state)):
+            raise ValueError(f"GridPolicy: the state {st} is not finite")
+        g = self.grid
+        k = axis
+        if k < 0:
+            k = int(np.argmax((state < g.lo) | (state > g.hi)))
+        raise ValueError(
+            f"GridPolicy: the state {st} is outside the grid on axis {k} "
+            f"([{g.lo[k]:.6g}, {g.hi[k]:.6g}]); outside='raise'"
+        )
 
 
 @numba.njit(cache=True)
-def _interp_one(flat, x, lo, dx, shape, strides, out):  # type: ignore[no-untyped-def]
-    n = x.shape[0]
-    nc = flat.shape[0]
-    base = 0
-    frac = np.empty(n)
-    for k in range(n):
-        t = (x[k] - lo[k]) / dx[k]
-        if np.isnan(t):
-            out[:] = np.nan
-            return
-        top = shape[k] - 1
-        t = min(max(t, 0.0), float(top))
-        i = min(int(t), top - 1)
-        frac[k] = t - i
-        base += i * strides[k]
-    out[:] = 0.0
-    for corner in range(1 << n):
-        w = 1.0
-        off = 0
-        for k in range(n):
-            if (corner >> k) & 1:
-                w *= frac[k]
-                off += strides[k]
-            else:
-                w *= 1.0 - frac[k]
-        if w != 0.0:
-            for c in range(nc):
-                out[c] += w * flat[c, base + off]
+def _outside_axis(x, blo, bhi):  # type: ignore[no-untyped-def]
+    """-1 when ``x`` is finite and inside the bounds, else the first offending axis."""
+    for k in range(x.shape[0]):
+        v = x[k]
+        if not np.isfinite(v) or v < blo[k] or v > bhi[k]:
+            return k
+    return -1
 
 
-def load_policy(path: str | os.PathLike[str]) -> GridPolicy:
+@numba.njit(cache=True)
+def _eval_one(flat, x, lo, dx, shape, strides, per, blo, bhi, mode, out):  # type: ignore[no-untyped-def]
+    k = _outside_axis(x, blo, bhi)
+    if k >= 0:
+        finite = True
+        for j in range(x.shape[0]):
+            if not np.isfinite(x[j]):
+                finite = False
+        if mode == 2:
+            return k
+        if mode == 1 or not finite:
+            for c in range(flat.shape[0]):
+                out[c, 0] = np.nan
+            return -1
+    interp_point(flat, x, lo, dx, shape, strides, per, out, 0)
+    return -1
+
+
+@numba.njit(cache=True)
+def _eval_many(flat, pts, lo, dx, shape, strides, per, blo, bhi, mode, out):  # type: ignore[no-untyped-def]
+    for q in range(pts.shape[1]):
+        x = pts[:, q]
+        k = _outside_axis(x, blo, bhi)
+        if k >= 0:
+            finite = True
+            for j in range(x.shape[0]):
+                if not np.isfinite(x[j]):
+                    finite = False
+            if mode == 2:
+                return q
+            if mode == 1 or not finite:
+                for c in range(flat.shape[0]):
+                    out[c, q] = np.nan
+                continue
+        interp_point(flat, x, lo, dx, shape, strides, per, out, q)
+    return -1
+
+
+def load_policy(path: str | os.PathLike[str], *, outside: str = "clamp") -> GridPolicy:
     """The synthesized controller saved at ``path`` as a runtime callable ``u(x)``.
 
     Parameters
     ----------
     path : path
         A ``result.npz`` written by :meth:`densafe.SynthesisResult.save` or ``densafe
-        segway``, or the folder holding it. Loaded without pickle.
+        run``, or the folder holding it. Loaded without pickle; periodic axes come back.
+    outside : {"clamp", "nan", "raise"}
+        Out-of-grid behaviour (:class:`GridPolicy`).
 
     Returns
     -------
     GridPolicy
         ``u(x)`` for one state ``x`` of shape ``(n,)`` (returns ``(m,)``) or a batch of
-        shape ``(n, N)`` (returns ``(m, N)``); multilinear, clamped at the grid's edge.
+        shape ``(n, N)`` (returns ``(m, N)``); multilinear.
 
     Examples
     --------
@@ -130,4 +206,4 @@ def load_policy(path: str | os.PathLike[str]) -> GridPolicy:
     array([3.1])
     """
     _, _, grid, table = read_result_file(os.fspath(path))
-    return GridPolicy(grid, table)
+    return GridPolicy(grid, table, outside)

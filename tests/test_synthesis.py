@@ -10,8 +10,9 @@ import pytest
 from densafe import ControlAffine, Grid, QuadraticCost
 from densafe.density import rollout
 from densafe.density.rollout import closed_loop
+from densafe.hjb import solve_hjb
 from densafe.supply import TruncatedGaussian
-from densafe.synthesis import SafeControlProblem, load, synthesize
+from densafe.synthesis import SafeControlProblem, SynthesisSettings, load, synthesize
 
 GRID = Grid([-2, -1.5], [2, 1.5], (81, 61))
 RADIUS = 0.4
@@ -36,11 +37,14 @@ KDE = dict(n_trajectories=1500, t_s=0.05)
 
 def test_kde_synthesis_converges_and_is_safe_in_simulation():
     prob = _problem()
-    res = synthesize(prob, GRID, density="kde", alpha=20.0, eps=1e-3, max_iter=30,
-                     density_options=KDE, progress=False)
+    res = synthesize(prob, GRID, max_iter=30, density_options=KDE, progress=False)
     assert res.converged, res.message
-    assert res.history[0]["excess"] > 0.1  # the unconstrained optimum drives into the disc
-    assert res.history[-1]["excess"] <= 1e-3
+    assert all(c["passed"] for c in res.checks.values()), res.checks
+    # the unconstrained optimum drives into the disc
+    assert res.history[0]["danger_fraction"] > 0.05
+    assert res.history[0]["danger_trajectories"] > 0
+    assert res.history[-1]["danger_fraction"] <= SynthesisSettings().tol
+    assert res.history[-1]["danger_trajectories"] == 0
     # the guarantee judged in continuous simulation, from fresh initial states
     x0 = prob.supply.sample(2000, np.random.default_rng(123))
     f = closed_loop(prob.dynamics, res.controller())
@@ -48,8 +52,8 @@ def test_kde_synthesis_converges_and_is_safe_in_simulation():
     r = np.hypot(traj[:, 0], traj[:, 1])
     assert np.min(r) > RADIUS
     # without the constraint they would have hit it
-    unc = synthesize(prob, GRID, density="kde", alpha=20.0, eps=1e9, max_iter=1,
-                     density_options=KDE, progress=False)
+    unc = synthesize(prob, GRID, max_iter=1, density_options=KDE, progress=False)
+    assert not unc.converged and "NOT converged" in unc.message
     traj0 = rollout(closed_loop(prob.dynamics, unc.controller()), x0, t_s=0.01,
                     n_steps=400).states
     assert np.mean(np.min(np.hypot(traj0[:, 0], traj0[:, 1]), axis=0) < RADIUS) > 0.5
@@ -57,9 +61,7 @@ def test_kde_synthesis_converges_and_is_safe_in_simulation():
 
 def test_adjoint_synthesis_keeps_strong_duality():
     prob = _problem()
-    res = synthesize(prob, GRID, density="adjoint", alpha=20.0, eps=1e-3, max_iter=5,
-                     progress=False)
-    assert not res.converged and "NOT converged" in res.message
+    res = synthesize(prob, GRID, density="adjoint", max_iter=5, progress=False)
     for h in res.history:
         assert h["primal_cost"] == pytest.approx(h["dual_cost"] + h["penalty_cost"], rel=1e-6)
     # the multiplier only grows where the density exceeds rho_max, and only inside X_d
@@ -86,7 +88,7 @@ def test_resume_refuses_another_problem(tmp_path):
     prob = _problem()
     kw = dict(density="kde", eps=1e-9, density_options=KDE, progress=False)
     synthesize(prob, GRID, max_iter=1, checkpoint_dir=tmp_path, **kw)
-    with pytest.raises(ValueError, match="another problem"):
+    with pytest.raises(ValueError, match="another run.*alpha: 1.0 -> 2.0"):
         synthesize(prob, GRID, max_iter=3, checkpoint_dir=tmp_path, resume=True, alpha=2.0, **kw)
 
 
@@ -109,7 +111,8 @@ def test_save_and_load_without_pickle(tmp_path):
     res = synthesize(prob, GRID, density="adjoint", eps=1e-9, max_iter=2, progress=False)
     path = res.save(tmp_path / "result.npz")
     with np.load(path, allow_pickle=False) as z:
-        assert z["policy"].shape == GRID.shape
+        assert z["policy"].shape == (1,) + GRID.shape
+        assert z["periodic"].tolist() == [False, False]
         np.testing.assert_array_equal(z["axis_1"], GRID.axes[1])
     back = load(path)
     np.testing.assert_array_equal(back.policy, res.policy)
@@ -126,14 +129,34 @@ def test_save_and_load_without_pickle(tmp_path):
         (dict(density="gauss"), "density"),
         (dict(alpha=0.0), "alpha"),
         (dict(eps=-1.0), "eps"),
+        (dict(tol=1.5), "tol"),
+        (dict(step="newton"), "step"),
         (dict(rho_max=-1.0), "rho_max"),
         (dict(max_iter=0), "max_iter"),
+        (dict(seed=-1), "seed"),
         (dict(resume=True), "resume"),
+        (dict(density_options={"n_trajectory": 10}), "n_trajectory"),
     ],
 )
 def test_bad_settings(kw, name):
     with pytest.raises(ValueError, match=name):
         synthesize(_problem(), GRID, progress=False, **kw)
+
+
+def test_unknown_keyword_is_a_type_error():
+    with pytest.raises(TypeError, match="alhpa"):
+        synthesize(_problem(), GRID, progress=False, alhpa=1.0)
+
+
+def test_sigma_and_policy_are_a_consistent_pair_after_max_iter():
+    """After max_iter the returned sigma is the one that produced the returned policy."""
+    prob = _problem()
+    res = synthesize(prob, GRID, density="adjoint", max_iter=2, progress=False)
+    assert not res.converged
+    sol = solve_hjb(GRID, dynamics=prob.dynamics, cost=prob.cost, kappa=prob.kappa,
+                    u_lo=prob.u_lo, u_hi=prob.u_hi, sigma=res.sigma, danger=res.danger)
+    np.testing.assert_allclose(sol.value, res.value, rtol=1e-6, atol=1e-8)
+    assert res.history[-1]["sigma_max"] == pytest.approx(float(res.sigma.max()))
 
 
 def test_danger_set_off_the_grid_is_an_error():
