@@ -63,6 +63,7 @@ from densafe.hjb import HJBSettings, solve_hjb
 from densafe.io import atomic_savez, atomic_write_json, grid_from_axes, load_npz, read_result_file
 from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
+from densafe.resources import check_memory, hjb_bytes
 from densafe.supply import as_generator
 
 __all__ = [
@@ -503,6 +504,8 @@ def synthesize(
         raise TypeError(f"`grid` must be a densafe.Grid, got {type(grid).__name__}")
     if resume and checkpoint_dir is None:
         raise ValueError("`resume=True` needs `checkpoint_dir`")
+    check_memory(hjb_bytes(grid.size, grid.ndim, problem.u_lo.size) + 6 * 8 * grid.size,
+                 f"Algorithm 1 on a grid of {grid.size:,} nodes {grid.shape}")
     opts = dict(density_options or {})
     _check_density_options(st.density, opts)
     kde = st.density == "kde"
