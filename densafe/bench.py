@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
 
 __all__ = ["BenchRow", "bench_hjb", "format_table"]
 
@@ -72,6 +73,10 @@ def bench_hjb(
 ) -> tuple[list[BenchRow], dict[str, Any]]:
     """Time the Segway policy evaluation and policy iteration against SciPy baselines.
 
+    Rows (a)-(c) time one policy evaluation; (d) cold and warm policy iteration with the
+    typed dynamics and cost; (e) the cold solve again with both wrapped as plain callables
+    (probed affine-quadratic improvement), and its ratio to (d).
+
     Returns
     -------
     rows : list of BenchRow
@@ -84,17 +89,19 @@ def bench_hjb(
     from densafe.hjb.solver import _Evaluator
     from densafe.scenario import load_scenario
 
-    sc = load_scenario()
+    sc = load_scenario("segway")
     grid = sc.grid()
-    dyn = sc.dynamics()
-    cost = sc.cost()
-    u0 = sc.legacy_controller()
-    u_lo, u_hi = sc.input.u_lo, sc.input.u_hi
+    problem = sc.problem()
+    dyn = problem.dynamics
+    cost = problem.cost
+    u0 = sc.nominal()
+    u_lo, u_hi = problem.u_lo, problem.u_hi
     x = grid.points()
-    pol = np.clip(u0(x), u_lo, u_hi)
+    pol = np.clip(np.asarray(u0(x), dtype=float).reshape((u_lo.size,) + grid.shape),
+                  u_lo.reshape((-1,) + (1,) * grid.ndim), u_hi.reshape((-1,) + (1,) * grid.ndim))
     drift = dyn(x, pol)
     c = cost(x, pol).ravel()
-    kappa = sc.synthesis.kappa
+    kappa = problem.kappa
     ev = _Evaluator(grid, kappa, LinearSolverSettings(rtol=rtol))
     M = system_matrix(grid, drift, kappa)
     d = M.diagonal()
@@ -133,28 +140,47 @@ def bench_hjb(
 
     # (d) full policy iteration on the quadratic cost ||u - u0||^2, cold and warm-started
     settings = HJBSettings(linear=LinearSolverSettings(rtol=rtol))
-    kw: dict[str, Any] = dict(dynamics=dyn, cost=cost, kappa=kappa, u_lo=[u_lo], u_hi=[u_hi],
-                              settings=settings)
+    kw: dict[str, Any] = dict(kappa=kappa, u_lo=u_lo, u_hi=u_hi, settings=settings)
     say("(d) policy iteration, cold")
-    ts_d, sol = _time(lambda: solve_hjb(grid, **kw), max(1, repeat - 1))
+    ts_d, sol = _time(lambda: solve_hjb(grid, dynamics=dyn, cost=cost, **kw), max(1, repeat - 1))
     rows.append(BenchRow("(d) policy iteration, cold", ts_d,
-                         f"{sol.iterations} evaluations, converged={sol.converged}"))
+                         f"{sol.iterations} evaluations, converged={sol.converged}, "
+                         f"{sol.improvement}"))
     # warm: the next primal solve of Algorithm 1, after a multiplier step on X_d
-    danger = sc.danger_mask(grid)
+    danger = problem.danger_mask(grid)
     sigma = np.where(danger, 1.0, 0.0)
     say("(d) policy iteration, warm-started after a sigma step")
     ts_w, sol_w = _time(
-        lambda: solve_hjb(grid, sigma=sigma, danger=danger, initial_value=sol.value,
-                          initial_policy=sol.policy, **kw),
+        lambda: solve_hjb(grid, dynamics=dyn, cost=cost, sigma=sigma, danger=danger,
+                          initial_value=sol.value, initial_policy=sol.policy, **kw),
         max(1, repeat - 1),
     )
     rows.append(BenchRow("(d) policy iteration, warm (sigma step)", ts_w,
                          f"{sol_w.iterations} evaluations, converged={sol_w.converged}"))
+
+    # (e) the same cold solve with the dynamics and cost as plain callables: the
+    # improvement step probes them for the affine-quadratic form (issue 7)
+    def F(x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
+        return dyn(x, u)
+
+    def C(x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
+        return cost(x, u)
+
+    say("(e) policy iteration, cold, plain callables F(x, u), C(x, u)")
+    ts_e, sol_e = _time(lambda: solve_hjb(grid, dynamics=F, cost=C, **kw), max(1, repeat - 1))
+    big = np.abs(sol.value) > 0.01 * np.abs(sol.value).max()
+    dV = float(np.max(np.abs(sol_e.value - sol.value)[big] / np.abs(sol.value[big])))
+    ratio_e = statistics.median(ts_e) / statistics.median(ts_d)
+    rows.append(BenchRow("(e) policy iteration, cold, plain callables", ts_e,
+                         f"{sol_e.iterations} evaluations, converged={sol_e.converged}, "
+                         f"{sol_e.improvement}; {ratio_e:.2f}x (d), V within {dV:.1e} of (d)"))
     info.update(
         {
             "a_over_b": statistics.median(ts_b) / statistics.median(ts_a),
             "d_cold_over_b": statistics.median(ts_d) / statistics.median(ts_b),
             "pi_linear_iterations": sol.linear_iterations,
+            "plain_over_typed": ratio_e,
+            "plain_value_rel_diff": dV,
         }
     )
     return rows, info

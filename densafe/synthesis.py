@@ -733,7 +733,7 @@ def _checks(st: SynthesisSettings, fraction: float, excess: float, n_bad: int | 
     else:
         out["trajectories"] = {"entered": None, "passed": False,
                                "source": "not run (the density test did not pass)"}
-    lin = getattr(sol, "linear_converged", True)
+    lin = sol.linear_converged
     out["hjb"] = {"converged": bool(sol.converged), "linear_converged": bool(lin),
                   "residual": float(sol.residual_history[-1]) if sol.residual_history else None,
                   "message": sol.message, "passed": bool(sol.converged and lin)}

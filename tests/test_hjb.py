@@ -13,6 +13,7 @@ from densafe import ControlAffine, Grid, QuadraticCost
 from densafe.hjb import (
     HJBSettings,
     LinearSolverSettings,
+    PolicyEvaluationError,
     evaluate_policy,
     forward_backward_differences,
     solve_hjb,
@@ -50,6 +51,7 @@ def test_discounted_lqr_convergence_order():
     for n in (51, 101, 201):
         sol, err, rel = _double_integrator(n)
         assert sol.converged, sol.message
+        assert sol.improvement == "typed-exact"
         errs.append(err)
     h = 4.0 / (np.array([51, 101, 201]) - 1)
     order = np.polyfit(np.log(h), np.log(errs), 1)[0]
@@ -90,6 +92,8 @@ def test_minimum_time_closed_form():
     for n in (41, 81, 161, 321):
         sol, exact = _min_time_1d(n)
         assert sol.converged
+        # plain callables, F affine and C constant in u: the exact piecewise-linear step
+        assert sol.improvement == "probed-exact", sol.improvement_detail
         x = sol.grid.axes[0]
         # the optimal input points to the target
         out = np.abs(x) > 0.25 + 1e-9
@@ -220,8 +224,10 @@ def test_direct_and_iterative_solvers_agree():
     V1 = evaluate_policy(grid, dyn, cost, KAPPA, pol, linear=LinearSolverSettings(method="direct"))
     V2 = evaluate_policy(grid, dyn, cost, KAPPA, pol, linear=LinearSolverSettings(rtol=1e-12))
     V3 = evaluate_policy(
+        # 1e-11: at 1e-12 Jacobi-BiCGSTAB's recursive residual drifts below the true one
+        # (true 4e-12 at 164 iterations), which evaluate_policy now refuses
         grid, dyn, cost, KAPPA, pol, linear=LinearSolverSettings(preconditioner="jacobi",
-                                                                 rtol=1e-12)
+                                                                 rtol=1e-11)
     )
     np.testing.assert_allclose(V2, V1, rtol=1e-8, atol=1e-8)
     np.testing.assert_allclose(V3, V1, rtol=1e-8, atol=1e-8)
@@ -311,3 +317,60 @@ def test_stencil_transpose_matches_csr_transpose():
     x, info = solve_linear(sysm.transpose(), b, settings=LinearSolverSettings(rtol=1e-12))
     assert info.converged
     np.testing.assert_allclose(M.T @ x, b, atol=1e-9)
+
+
+# ------------------------------------------------------------ honest status
+def _lqr_61(**settings):
+    grid = Grid([-2, -2], [2, 2], (61, 61))
+    return solve_hjb(grid, dynamics=ControlAffine.linear(A_DI, B_DI),
+                     cost=QuadraticCost.lqr(np.eye(2), np.eye(1)), kappa=KAPPA, u_lo=[-10.0],
+                     u_hi=[10.0], settings=HJBSettings(**settings))
+
+
+@pytest.mark.parametrize("maxiter", [1, 3])
+@pytest.mark.parametrize("max_iter", [3, 8, 50])
+def test_converged_is_never_true_above_the_linear_tolerance(maxiter, max_iter):
+    rtol = 1e-8
+    sol = _lqr_61(max_iter=max_iter, linear=LinearSolverSettings(maxiter=maxiter, rtol=rtol))
+    assert sol.linear_residual == sol.residual_history[-1]
+    if sol.converged:
+        assert sol.linear_converged and sol.linear_residual <= rtol, sol.message
+    if sol.linear_residual > rtol:
+        assert not sol.converged and not sol.linear_converged
+        assert "above the linear tolerance" in sol.message, sol.message
+
+
+def test_short_linear_solves_are_reported():
+    # 61^2 LQR, 3 Krylov iterations a solve, 8 policy iterations: the last solve falls short
+    sol = _lqr_61(max_iter=8, linear=LinearSolverSettings(maxiter=3))
+    assert sol.linear_residual > 1e-8
+    assert not sol.converged and not sol.linear_converged
+    assert "above the linear tolerance" in sol.message and "linear.maxiter" in sol.message
+    full = _lqr_61()
+    assert full.converged and full.linear_converged and full.linear_residual <= 1e-8
+
+
+def test_evaluate_policy_refuses_an_unconverged_solve():
+    grid = Grid([-2, -2], [2, 2], (41, 41))
+    pol = np.random.default_rng(2).uniform(-1, 1, (1,) + grid.shape)
+    dyn = ControlAffine.linear(A_DI, B_DI)
+    cost = QuadraticCost.lqr(np.eye(2), np.eye(1))
+    V = evaluate_policy(grid, dyn, cost, KAPPA, pol, linear=LinearSolverSettings(method="direct"))
+    with pytest.raises(PolicyEvaluationError, match="missed its tolerance") as exc:
+        evaluate_policy(grid, dyn, cost, KAPPA, pol, linear=LinearSolverSettings(maxiter=1))
+    err = exc.value
+    assert err.info.residual > err.rtol == 1e-8 and err.info.iterations == 1
+    # the iterate it refused to return is far from the value
+    assert np.max(np.abs(err.value - V)) > 0.1 * np.max(np.abs(V))
+
+
+def test_linear_solver_errors_propagate_with_context(monkeypatch):
+    import densafe.hjb.solver as solver
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("linear solver bicgstab+ilu0 diverged")
+
+    monkeypatch.setattr(solver, "solve_linear", broken)
+    with pytest.raises(RuntimeError, match="diverged") as exc:
+        _lqr_61(max_iter=3)
+    assert any("policy evaluation 1" in note for note in exc.value.__notes__)

@@ -8,12 +8,35 @@ The upwind Hamiltonian at node I for input u is (MATH.md, "policy improvement")
 
 with ``f = F(x_I, u)``. Using this form, not a central gradient, makes policy iteration
 monotone.
+
+Three ways to minimize it, from the most to the least structure:
+
+- **Exact, affine-quadratic.** When ``F(x, u) = a(x) + G(x) w`` and
+  ``C(x, u) = c_0(x) + g(x) . w + w^T R(x) w`` (``w = u - u_c``, ``u_c`` the centre of the
+  box), ``H`` is piecewise quadratic in ``u``, cut where some ``f_k`` changes sign
+  (:func:`improve_model`). A :class:`~densafe.problem.ControlAffine` /
+  :class:`~densafe.problem.QuadraticCost` pair gives this form directly
+  (:meth:`AffineQuadraticModel.from_typed`); for plain callables
+  :func:`probe_affine_quadratic` recovers it by evaluating ``F`` and ``C`` at a few inputs.
+- **Lattice search** (:func:`improve_by_search`) over a finite set of inputs.
+- **Refinement** (:func:`refine_search`) of a lattice minimizer by vectorized golden-section
+  search per input axis, inside the neighbouring lattice cells.
+
+Every path compares its result with the present policy on the true ``H`` (or takes the
+exact minimizer), so ``H`` never increases and policy iteration stays monotone.
+
+References
+----------
+J. Kiefer, "Sequential minimax search for a maximum", Proc. AMS 4 (1953) (golden section).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -21,14 +44,175 @@ from numpy.typing import NDArray
 
 from densafe.problem import ControlAffine, Cost, Dynamics, QuadraticCost
 
-__all__ = ["upwind_hamiltonian", "improve_affine_quadratic", "improve_by_search"]
+__all__ = [
+    "AffineQuadraticModel",
+    "ProbeResult",
+    "improve_affine_quadratic",
+    "improve_by_search",
+    "improve_model",
+    "input_lattice",
+    "probe_affine_quadratic",
+    "refine_search",
+    "upwind_hamiltonian",
+]
 
 Array = NDArray[np.float64]
+_INVPHI = (math.sqrt(5.0) - 1.0) / 2.0  # golden-section ratio, 0.618...
 
 
 def upwind_hamiltonian(cost: Array | float, drift: Array, Dp: Array, Dm: Array) -> Array:
     """``C + sum_k max(f_k,0) D_k^+ V + min(f_k,0) D_k^- V``; drift, Dp, Dm ``(n, *b)``."""
     return cost + np.sum(np.maximum(drift, 0.0) * Dp + np.minimum(drift, 0.0) * Dm, axis=0)
+
+
+# ------------------------------------------------------------ the affine-quadratic form
+@dataclass(frozen=True, eq=False)
+class AffineQuadraticModel:
+    """Drift and cost affine and quadratic in the input, node by node (flattened).
+
+    With ``w = u - origin``:
+
+    .. math::
+
+        F(x_I, u) = a_I + G_I w, \\qquad C(x_I, u) = c_{0,I} + g_I \\cdot w + w^T R_I w.
+
+    Attributes
+    ----------
+    origin : ndarray, shape (m,)
+        The expansion point ``u_c`` (the centre of the input box).
+    a : ndarray, shape (n, N)
+    G : ndarray, shape (n, m, N)
+    c0 : ndarray, shape (N,)
+    g : ndarray, shape (m, N)
+    R : ndarray, shape (m, m, N)
+        Symmetric, positive definite at every node for ``m > 1``, ``>= 0`` for ``m = 1``.
+    shape : tuple of int
+        The node batch shape ``b``, ``prod(b) = N``.
+    """
+
+    origin: Array
+    a: Array
+    G: Array
+    c0: Array
+    g: Array
+    R: Array
+    shape: tuple[int, ...]
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.G.shape[1])
+
+    @classmethod
+    def from_typed(
+        cls, x: Array, dynamics: ControlAffine, cost: QuadraticCost, u_lo: Array, u_hi: Array
+    ) -> AffineQuadraticModel:
+        """The model of ``f(x) + g(x) u`` and ``c(x) + (u - r(x))^T R (u - r(x))``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n, *b)
+        u_lo, u_hi : ndarray, shape (m,)
+        """
+        shape = x.shape[1:]
+        n = x.shape[0]
+        N = int(np.prod(shape)) if shape else 1
+        b = 0.5 * (np.asarray(u_lo, dtype=float) + np.asarray(u_hi, dtype=float))
+        m = b.size
+        G_raw = np.asarray(dynamics.input_matrix(x), dtype=float)
+        f_raw = np.asarray(dynamics.drift(x), dtype=float)
+        try:
+            G = np.ascontiguousarray(np.broadcast_to(G_raw, (n, m) + shape).reshape(n, m, N))
+            f = np.broadcast_to(f_raw, (n,) + shape).reshape(n, N)
+        except ValueError:
+            raise ValueError(
+                f"`dynamics.input_matrix(x)` and `dynamics.drift(x)` must have shapes "
+                f"{(n, m) + shape} and {(n,) + shape}, got {G_raw.shape} and {f_raw.shape}"
+            ) from None
+        a = f + np.einsum("kjN,j->kN", G, b)
+        R = np.asarray(cost.R, dtype=float)
+        d = b[:, None] - cost.ref(x).reshape(m, N)  # u - r = w + (u_c - r)
+        g = 2.0 * (R @ d)
+        c0 = np.broadcast_to(cost.state_part(x), shape).reshape(N) + np.einsum(
+            "iN,ij,jN->N", d, R, d
+        )
+        Rn = np.ascontiguousarray(np.broadcast_to(R[:, :, None], (m, m, N)))
+        return cls(b, np.ascontiguousarray(a), G, np.ascontiguousarray(c0), g, Rn, shape)
+
+    @cached_property
+    def R_inv(self) -> Array:
+        """``R_I^{-1}``, shape (m, m, N) (``m > 1`` only)."""
+        return np.ascontiguousarray(np.moveaxis(np.linalg.inv(np.moveaxis(self.R, -1, 0)), 0, -1))
+
+    def hamiltonian(self, w: Array, Dp: Array, Dm: Array) -> Array:
+        """``H`` at inputs ``origin + w``; ``w`` (m, N), ``Dp, Dm`` (n, N) -> (N,)."""
+        f = self.a + np.einsum("kjN,jN->kN", self.G, w)
+        c = self.c0 + np.einsum("jN,jN->N", self.g, w) + np.einsum("iN,ijN,jN->N", w, self.R, w)
+        return upwind_hamiltonian(c, f, Dp, Dm)
+
+
+def improve_model(
+    model: AffineQuadraticModel,
+    Dp: Array,
+    Dm: Array,
+    u_lo: Array,
+    u_hi: Array,
+    current: Array | None = None,
+) -> Array:
+    """Minimize the upwind Hamiltonian of an affine-quadratic model over ``[u_lo, u_hi]``.
+
+    For scalar u, ``H(u)`` is piecewise quadratic with breakpoints where some
+    ``f_k(u) = 0``; on each piece the sign pattern is fixed, so the minimizer is the clipped
+    stationary point (``R_I > 0``) or an end of the piece (``R_I = 0``). Every piece is tried
+    and the best kept: the result is the exact minimizer over the box.
+
+    For ``m > 1`` each of the ``2^n`` sign patterns gives a quadratic whose box-clipped
+    stationary point is a candidate; the candidates, the box corners and ``current`` are
+    compared on the true ``H``. This is exact where ``H`` is a single quadratic with
+    diagonal ``R`` and never increases ``H`` over ``current``; elsewhere it is a descent
+    step, not a proven global minimizer (policy iteration stays monotone).
+
+    Parameters
+    ----------
+    model : AffineQuadraticModel
+    Dp, Dm : ndarray, shape (n, *b)
+        Forward and backward differences of V.
+    u_lo, u_hi : ndarray, shape (m,)
+    current : ndarray, shape (m, *b), optional
+        The present policy, a fallback candidate (``m > 1``).
+
+    Returns
+    -------
+    ndarray, shape (m, *b)
+    """
+    n, m, N = model.G.shape
+    shape = model.shape
+    dp = np.ascontiguousarray(np.asarray(Dp, dtype=float).reshape(n, N))
+    dm = np.ascontiguousarray(np.asarray(Dm, dtype=float).reshape(n, N))
+    wlo = np.asarray(u_lo, dtype=float) - model.origin
+    whi = np.asarray(u_hi, dtype=float) - model.origin
+    if m == 1:
+        out = np.empty(N)
+        _pieces_kernel(model.a, np.ascontiguousarray(model.G[:, 0]), model.g[0],
+                       np.ascontiguousarray(model.R[0, 0]), dp, dm, float(wlo[0]),
+                       float(whi[0]), out)
+        return (out + model.origin[0]).reshape((1,) + shape)
+
+    def H(w: Array) -> Array:
+        return model.hamiltonian(w, dp, dm)
+
+    cands: list[Array] = []
+    if current is not None:
+        cands.append(np.asarray(current, dtype=float).reshape(m, N) - model.origin[:, None])
+    Rinv = model.R_inv
+    for signs in itertools.product((True, False), repeat=n):
+        D = np.where(np.asarray(signs)[:, None], dp, dm)
+        lin = model.g + np.einsum("kjN,kN->jN", model.G, D)  # dH/dw = lin + 2 R w
+        w = -0.5 * np.einsum("ijN,jN->iN", Rinv, lin)
+        cands.append(np.clip(w, wlo[:, None], whi[:, None]))
+    for corner in itertools.product(*[(wlo[j], whi[j]) for j in range(m)]):
+        cands.append(np.broadcast_to(np.asarray(corner)[:, None], (m, N)))
+    w_best, _ = _best_of(cands, H)
+    return (w_best + model.origin[:, None]).reshape((m,) + shape)
 
 
 def improve_affine_quadratic(
@@ -43,16 +227,8 @@ def improve_affine_quadratic(
 ) -> Array:
     """Exact minimizer of the upwind Hamiltonian for ``f(x) + g(x) u`` and a quadratic cost.
 
-    For scalar u, ``H(u)`` is piecewise quadratic with breakpoints where some
-    ``f_k(u) = 0``; on each piece the sign pattern is fixed, so the minimizer is the clipped
-    stationary point. Every piece is tried and the best kept: the result is the exact
-    minimizer over ``[u_lo, u_hi]``.
-
-    For ``m > 1`` each of the ``2^n`` sign patterns gives a quadratic whose box-clipped
-    minimizer is a candidate; the candidates, the box corners and ``current`` are compared
-    on the true ``H``. This is exact where ``H`` is a single quadratic with diagonal ``R``
-    and never increases ``H`` over ``current``, but where ``H`` is not convex it is a
-    descent step, not a proven global minimizer (policy iteration stays monotone).
+    :func:`improve_model` on :meth:`AffineQuadraticModel.from_typed` (see there for what
+    "exact" means for ``m > 1``). :func:`densafe.solve_hjb` builds the model once per solve.
 
     Parameters
     ----------
@@ -67,80 +243,40 @@ def improve_affine_quadratic(
     -------
     ndarray, shape (m, *b)
     """
-    a = np.asarray(dynamics.drift(x), dtype=float)
-    G = np.asarray(dynamics.input_matrix(x), dtype=float)  # (n, m, *b)
-    n = x.shape[0]
-    m = G.shape[1]
-    ref = cost.ref(x)
-    c0 = cost.state_part(x)
-    R = cost.R
-
-    def H(u: Array) -> Array:
-        f = a + np.einsum("ij...,j...->i...", G, u)
-        d = u - ref
-        return c0 + np.einsum("i...,ij,j...->...", d, R, d) + upwind_hamiltonian(0.0, f, Dp, Dm)
-
-    if m == 1:
-        return _scalar_pieces(a, G[:, 0], ref[0], c0, float(R[0, 0]), Dp, Dm, u_lo[0], u_hi[0])[
-            None
-        ]
-
-    Rinv = np.linalg.inv(R)
-    cands: list[Array] = []
-    for signs in itertools.product((True, False), repeat=n):
-        D = np.stack([Dp[k] if signs[k] else Dm[k] for k in range(n)])
-        grad_lin = np.einsum("ij...,i...->j...", G, D)  # sum_k g_kj D_k, shape (m, *b)
-        u = ref - 0.5 * np.einsum("ij,j...->i...", Rinv, grad_lin)
-        cands.append(np.clip(u, _b(u_lo, u), _b(u_hi, u)))
-    for corner in itertools.product(*[(u_lo[j], u_hi[j]) for j in range(m)]):
-        c = np.asarray(corner).reshape((m,) + (1,) * (ref.ndim - 1))
-        cands.append(np.broadcast_to(c, ref.shape))
-    if current is not None:
-        cands.append(current)
-    return _best_of(cands, H)
+    model = AffineQuadraticModel.from_typed(x, dynamics, cost, u_lo, u_hi)
+    return improve_model(model, Dp, Dm, u_lo, u_hi, current)
 
 
-def _best_of(candidates: list[Array], H: Callable[[Array], Array]) -> Array:
-    """Node by node, the candidate input ``(m, *b)`` with the smallest ``H`` (first on ties)."""
+def _best_of(candidates: list[Array], H: Callable[[Array], Array]) -> tuple[Array, Array]:
+    """Node by node, the candidate input with the smallest ``H`` (the first on ties).
+
+    Non-finite ``H`` counts as ``+inf``. Returns ``(best, H(best))``.
+    """
     best = np.array(candidates[0], dtype=float)
-    best_h = H(candidates[0])
+    best_h = _finite_or_inf(H(candidates[0]))
     for u in candidates[1:]:
-        h = H(u)
+        h = _finite_or_inf(H(u))
         better = h < best_h
         best = np.where(better[None], u, best)
         best_h = np.where(better, h, best_h)
-    return best
+    return best, best_h
 
 
-def _b(v: Array, like: Array) -> Array:
-    return v.reshape((-1,) + (1,) * (like.ndim - 1))
-
-
-def _scalar_pieces(
-    a: Array, b: Array, ref: Array, c0: Array, R: float, Dp: Array, Dm: Array, lo: float, hi: float
-) -> Array:
-    """Exact scalar-input minimization over the pieces cut by the breakpoints -a_k / b_k."""
-    n = a.shape[0]
-    shape = a.shape[1:]
-
-    def flat(z: Array) -> Array:
-        return np.ascontiguousarray(np.broadcast_to(z, (n,) + shape).reshape(n, -1))
-
-    def flat1(z: Array) -> Array:
-        return np.ascontiguousarray(np.broadcast_to(z, shape).reshape(-1))
-
-    out = np.empty(int(np.prod(shape)) if shape else 1)
-    _pieces_kernel(flat(a), flat(b), flat1(ref), flat1(c0), float(R), flat(Dp), flat(Dm),
-                   float(lo), float(hi), out)
-    return out.reshape(shape)
+def _finite_or_inf(h: Array) -> Array:
+    h = np.asarray(h, dtype=float)
+    return np.where(np.isfinite(h), h, np.inf)
 
 
 @numba.njit(cache=True)
-def _pieces_kernel(a, b, ref, c0, R, Dp, Dm, lo, hi, out):  # type: ignore[no-untyped-def]
+def _pieces_kernel(a, b, g, R, Dp, Dm, lo, hi, out):  # type: ignore[no-untyped-def]
+    """Scalar input, per node: exact minimum of ``g w + R w^2 + sum_k upwind(a_k + b_k w)``.
+
+    ``a, b, Dp, Dm`` are ``(n, N)``, ``g, R`` are ``(N,)``, ``R >= 0``; ``w`` in ``[lo, hi]``.
+    """
     n, N = a.shape
     edges = np.empty(n + 2)
     for i in range(N):
-        # breakpoints where some f_k(u) = a_k + b_k u changes sign, clipped, sorted
+        # breakpoints where some f_k(w) = a_k + b_k w changes sign, clipped, sorted
         m = 0
         edges[0] = lo
         for k in range(n):
@@ -154,30 +290,281 @@ def _pieces_kernel(a, b, ref, c0, R, Dp, Dm, lo, hi, out):  # type: ignore[no-un
                 edges[j] = e
                 m += 1
         edges[m + 1] = hi
+        Ri = R[i]
         best_u = lo
         best_h = np.inf
         for p in range(m + 1):
             left = edges[p]
             right = edges[p + 1]
             mid = 0.5 * (left + right)
-            slope = 0.0
+            slope = g[i]
             for k in range(n):
                 if a[k, i] + b[k, i] * mid > 0.0:  # the sign pattern of this piece
                     slope += b[k, i] * Dp[k, i]
                 else:
                     slope += b[k, i] * Dm[k, i]
-            u = min(max(ref[i] - slope / (2.0 * R), left), right)
-            h = c0[i] + R * (u - ref[i]) ** 2
-            for k in range(n):
-                f = a[k, i] + b[k, i] * u
-                if f > 0.0:
-                    h += f * Dp[k, i]
+            # convex piece: the clipped stationary point; linear piece: its two ends
+            n_c = 1 if Ri > 0.0 else 2
+            for c in range(n_c):
+                if Ri > 0.0:
+                    u = min(max(-slope / (2.0 * Ri), left), right)
                 else:
-                    h += f * Dm[k, i]
-            if h < best_h:
-                best_h = h
-                best_u = u
+                    u = left if c == 0 else right
+                h = g[i] * u + Ri * u * u
+                for k in range(n):
+                    f = a[k, i] + b[k, i] * u
+                    if f > 0.0:
+                        h += f * Dp[k, i]
+                    else:
+                        h += f * Dm[k, i]
+                if h < best_h:
+                    best_h = h
+                    best_u = u
         out[i] = best_u
+
+
+# ------------------------------------------------------------------------- probing
+@dataclass(frozen=True)
+class ProbeResult:
+    """What :func:`probe_affine_quadratic` found.
+
+    Attributes
+    ----------
+    model : AffineQuadraticModel or None
+        The recovered form, or None when the identities failed.
+    message : str
+        Why it failed, or how well the identities held.
+    defect_dynamics, defect_cost : float
+        Largest relative defect of the affine and quadratic identities (see the function).
+    evaluations : int
+        Calls of each of ``F`` and ``C``.
+    """
+
+    model: AffineQuadraticModel | None
+    message: str
+    defect_dynamics: float
+    defect_cost: float
+    evaluations: int
+
+
+def probe_affine_quadratic(
+    x: Array,
+    dynamics: Dynamics,
+    cost: Cost,
+    u_lo: Array,
+    u_hi: Array,
+    *,
+    rtol: float = 1e-8,
+    samples: int = 4,
+    seed: int = 0,
+) -> ProbeResult:
+    """Decide whether ``F`` is affine and ``C`` quadratic in ``u``, and recover both.
+
+    With ``u_c`` the centre of the box and ``h_j`` its half-widths, ``F`` and ``C`` are
+    evaluated at ``u_c``, at ``u_c +- h_j e_j`` (the faces of the box), at
+    ``u_c + h_i e_i + h_j e_j`` for every pair ``i < j``, and at ``samples`` inputs drawn
+    uniformly in the box independently at every node. Central differences give
+
+    .. math::
+
+        G_j = \\frac{F^+_j - F^-_j}{2 h_j}, \\quad g_j = \\frac{C^+_j - C^-_j}{2 h_j}, \\quad
+        R_{jj} = \\frac{C^+_j + C^-_j - 2 C_0}{2 h_j^2},
+
+    and ``R_ij`` from the pair points. The identities are then checked at every node:
+    ``F^+_j + F^-_j - 2 F_0 = 0``, ``F`` at the pair points and the random points equal to
+    ``a + G w``, ``C`` at the random points equal to ``c_0 + g.w + w^T R w``. A defect
+    counts relative to the values' scale: component ``k`` of ``F`` against
+    ``max |F_k|`` over all probes and nodes, ``C`` against ``max |C|``. All must be at most
+    ``rtol``. Curvature must be usable: for ``m = 1``, ``R >= 0`` at every node (``|R|``
+    within its resolution ``rtol max|C| / h^2`` counts as 0: a linear cost); for ``m > 1``,
+    ``R`` positive definite at every node (smallest eigenvalue above that resolution).
+
+    A passing probe is strong evidence, not a proof: a nonlinearity hidden from every
+    probe point passes. Pass ``HJBSettings(improvement="search")`` to skip probing.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n, *b)
+        The grid nodes.
+    dynamics, cost : callable
+        ``F(x, u) -> (n, *b)`` and ``C(x, u) -> b``, state-first.
+    u_lo, u_hi : ndarray, shape (m,)
+    rtol : float
+        Tolerance of the identities, relative to the values' scale.
+    samples : int
+        Random inputs per node used to check the identities.
+    seed : int
+        Seed of the random inputs (the probe is deterministic).
+
+    Returns
+    -------
+    ProbeResult
+    """
+    lo = np.asarray(u_lo, dtype=float)
+    hi = np.asarray(u_hi, dtype=float)
+    n = x.shape[0]
+    shape = x.shape[1:]
+    N = int(np.prod(shape)) if shape else 1
+    m = lo.size
+    origin = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo)
+    free = [j for j in range(m) if half[j] > 0]
+    n_eval = 0
+
+    def ev(w: Array) -> tuple[Array, Array] | str:
+        """F, C at ``origin + w`` (w (m, N)), flattened, or a reason why not usable."""
+        nonlocal n_eval
+        n_eval += 1
+        u = (origin[:, None] + w).reshape((m,) + shape)
+        F = np.asarray(dynamics(x, u), dtype=float)
+        C = np.asarray(cost(x, u), dtype=float)
+        if F.shape != x.shape or C.shape != shape:
+            return "F or C returned a wrong shape at a probe input"
+        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(C))):
+            return "F or C returned a non-finite value at a probe input in the box"
+        return F.reshape(n, N), C.reshape(N)
+
+    def fail(msg: str, dF: float = np.inf, dC: float = np.inf) -> ProbeResult:
+        return ProbeResult(None, msg, dF, dC, n_eval)
+
+    def unit(j: int, s: float) -> Array:
+        w = np.zeros((m, N))
+        w[j] = s
+        return w
+
+    zero = np.zeros((m, N))
+    r0 = ev(zero)
+    if isinstance(r0, str):
+        return fail(r0)
+    F0, C0 = r0
+    G = np.zeros((n, m, N))
+    g = np.zeros((m, N))
+    R = np.zeros((m, m, N))
+    scale_F = np.abs(F0).max(axis=1)
+    scale_C = float(np.abs(C0).max())
+    defects_F: list[Array] = []  # (n, N) absolute defects of the affine identity
+    defects_C: list[Array] = []  # (N,) absolute defects of the quadratic identity
+    for j in free:
+        rp, rm = ev(unit(j, half[j])), ev(unit(j, -half[j]))
+        if isinstance(rp, str):
+            return fail(rp)
+        if isinstance(rm, str):
+            return fail(rm)
+        (Fp, Cp), (Fm, Cm) = rp, rm
+        G[:, j] = (Fp - Fm) / (2 * half[j])
+        g[j] = (Cp - Cm) / (2 * half[j])
+        R[j, j] = (Cp + Cm - 2 * C0) / (2 * half[j] ** 2)
+        defects_F.append(np.abs(Fp + Fm - 2 * F0))
+        scale_F = np.maximum(scale_F, np.maximum(np.abs(Fp).max(axis=1), np.abs(Fm).max(axis=1)))
+        scale_C = max(scale_C, float(np.abs(Cp).max()), float(np.abs(Cm).max()))
+    for i, j in itertools.combinations(free, 2):
+        w = unit(i, half[i]) + unit(j, half[j])
+        r = ev(w)
+        if isinstance(r, str):
+            return fail(r)
+        Fij, Cij = r
+        defects_F.append(np.abs(Fij - F0 - G[:, i] * half[i] - G[:, j] * half[j]))
+        R[i, j] = R[j, i] = (
+            Cij - C0 - g[i] * half[i] - g[j] * half[j] - R[i, i] * half[i] ** 2
+            - R[j, j] * half[j] ** 2
+        ) / (2 * half[i] * half[j])
+        scale_F = np.maximum(scale_F, np.abs(Fij).max(axis=1))
+        scale_C = max(scale_C, float(np.abs(Cij).max()))
+    rng = np.random.default_rng(seed)
+    for _ in range(samples):
+        w = rng.uniform(-1.0, 1.0, (m, N)) * half[:, None]
+        r = ev(w)
+        if isinstance(r, str):
+            return fail(r)
+        Fs, Cs = r
+        defects_F.append(np.abs(Fs - F0 - np.einsum("kjN,jN->kN", G, w)))
+        pred = C0 + np.einsum("jN,jN->N", g, w) + np.einsum("iN,ijN,jN->N", w, R, w)
+        defects_C.append(np.abs(Cs - pred))
+        scale_F = np.maximum(scale_F, np.abs(Fs).max(axis=1))
+        scale_C = max(scale_C, float(np.abs(Cs).max()))
+
+    # relative defects: component k of F against max|F_k|, C against max|C|
+    tiny = np.finfo(float).tiny
+    dF, nodeF = 0.0, 0
+    for d in defects_F:
+        rel = d / np.maximum(scale_F, tiny)[:, None]
+        k = int(np.argmax(rel))
+        if rel.flat[k] > dF:
+            dF, nodeF = float(rel.flat[k]), k % N
+    dC, nodeC = 0.0, 0
+    for d in defects_C:
+        rel = d / max(scale_C, tiny)
+        k = int(np.argmax(rel))
+        if rel[k] > dC:
+            dC, nodeC = float(rel[k]), k
+    at = _node_text(shape)
+    if not dF <= rtol:
+        return fail(f"F is not affine in u: relative defect {dF:.2g} > {rtol:g} at node "
+                    f"{at(nodeF)}", dF, dC)
+    if not dC <= rtol:
+        return fail(f"C is not quadratic in u: relative defect {dC:.2g} > {rtol:g} at node "
+                    f"{at(nodeC)}", dF, dC)
+    # curvature, to the resolution of the second differences
+    for j in range(m):
+        if j not in free:
+            R[j, j] = 1.0  # a fixed input: w_j = 0 is forced by the box, any R_jj > 0 will do
+    if free:
+        res_R = rtol * max(scale_C, tiny) / float(np.min(half[free]) ** 2)
+        if m == 1:
+            if np.any(R[0, 0] < -res_R):
+                k = int(np.argmin(R[0, 0]))
+                return fail(f"C is concave in u at node {at(k)} (R = {R[0, 0, k]:.3g})", dF, dC)
+            R[0, 0] = np.where(np.abs(R[0, 0]) <= res_R, 0.0, R[0, 0])
+        else:
+            sub = np.moveaxis(R[np.ix_(free, free)], -1, 0)
+            lam = np.linalg.eigvalsh(sub)[:, 0]
+            if np.any(lam <= res_R):
+                k = int(np.argmin(lam))
+                return fail(f"C is not strictly convex in u at node {at(k)} (smallest "
+                            f"eigenvalue of R {lam[k]:.3g}): the exact step for m > 1 needs "
+                            f"R positive definite", dF, dC)
+    a = F0
+    model = AffineQuadraticModel(origin, np.ascontiguousarray(a), G, np.ascontiguousarray(C0),
+                                 g, R, shape)
+    return ProbeResult(
+        model,
+        f"F affine and C quadratic in u to relative defects {dF:.1e}, {dC:.1e} "
+        f"({n_eval} probe evaluations)",
+        dF, dC, n_eval,
+    )
+
+
+def _node_text(shape: tuple[int, ...]) -> Callable[[int], str]:
+    def at(k: int) -> str:
+        return str(tuple(int(i) for i in np.unravel_index(k, shape))) if shape else "()"
+
+    return at
+
+
+# -------------------------------------------------------------------------- search
+def input_lattice(u_lo: Array, u_hi: Array, n: int) -> Array:
+    """``n`` evenly spaced inputs per axis of the box (one on a degenerate axis).
+
+    Returns
+    -------
+    ndarray, shape (c, m)
+    """
+    lo = np.asarray(u_lo, dtype=float)
+    hi = np.asarray(u_hi, dtype=float)
+    axes = [np.linspace(lo[j], hi[j], n) if hi[j] > lo[j] else np.array([lo[j]])
+            for j in range(lo.size)]
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return np.stack([g.ravel() for g in mesh], axis=1)
+
+
+def _hamiltonian_of(
+    x: Array, dynamics: Dynamics, cost: Cost, Dp: Array, Dm: Array
+) -> Callable[[Array], Array]:
+    def H(u: Array) -> Array:
+        c = np.asarray(cost(x, u), dtype=float)
+        return upwind_hamiltonian(c, np.asarray(dynamics(x, u), dtype=float), Dp, Dm)
+
+    return H
 
 
 def improve_by_search(
@@ -194,9 +581,10 @@ def improve_by_search(
     Parameters
     ----------
     candidates : ndarray, shape (c, m)
-        Inputs to try at every node (e.g. a lattice of the box).
+        Inputs to try at every node (e.g. :func:`input_lattice`).
     current : ndarray, shape (m, *b), optional
-        Also tried, so the step never increases ``H`` over the present policy.
+        Tried first and kept on ties, so the step never increases ``H`` over the present
+        policy.
 
     Returns
     -------
@@ -204,15 +592,85 @@ def improve_by_search(
     """
     batch = x.shape[1:]
     m = candidates.shape[1]
-    trial: list[Array] = [
+    trial: list[Array] = [] if current is None else [np.asarray(current, dtype=float)]
+    trial += [
         np.ascontiguousarray(np.broadcast_to(c.reshape((m,) + (1,) * len(batch)), (m,) + batch))
         for c in candidates
     ]
-    if current is not None:
-        trial.append(current)
+    best, _ = _best_of(trial, _hamiltonian_of(x, dynamics, cost, Dp, Dm))
+    return best
 
-    def H(u: Array) -> Array:
-        c = np.asarray(cost(x, u), dtype=float)
-        return upwind_hamiltonian(c, np.asarray(dynamics(x, u), dtype=float), Dp, Dm)
 
-    return _best_of(trial, H)
+def refine_search(
+    x: Array,
+    dynamics: Dynamics,
+    cost: Cost,
+    Dp: Array,
+    Dm: Array,
+    start: Array,
+    u_lo: Array,
+    u_hi: Array,
+    step: Array,
+    tol: Array,
+    *,
+    sweeps: int = 1,
+) -> Array:
+    """Refine inputs by golden-section search per input axis, never increasing ``H``.
+
+    Axis by axis (``sweeps`` passes over the axes), ``H`` is minimized over
+    ``u_j in [start_j - step_j, start_j + step_j]`` clipped to the box, the other inputs
+    held, by golden-section search on all nodes at once (one evaluation of ``F`` and ``C``
+    per section step) until the bracket is narrower than ``tol_j``. When ``start`` is a
+    lattice minimizer of ``H`` with lattice spacing ``step``, the bracket holds a local
+    minimizer and the result is within ``tol_j / 2`` of one where ``H`` is unimodal in
+    the bracket. A node keeps its ``start`` input unless the search finds a strictly
+    smaller ``H``.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n, *b)
+    Dp, Dm : ndarray, shape (n, *b)
+    start : ndarray, shape (m, *b)
+    u_lo, u_hi, step, tol : ndarray, shape (m,)
+        The box, the half-width of the bracket and the final bracket width per axis.
+    sweeps : int
+
+    Returns
+    -------
+    ndarray, shape (m, *b)
+    """
+    H = _hamiltonian_of(x, dynamics, cost, Dp, Dm)
+    u = np.array(start, dtype=float)
+    h_u = _finite_or_inf(H(u))
+    m = u.shape[0]
+    for _ in range(sweeps):
+        for j in range(m):
+            if not (u_hi[j] > u_lo[j] and step[j] > 0 and tol[j] > 0):
+                continue
+            a = np.maximum(u[j] - step[j], u_lo[j])
+            b = np.minimum(u[j] + step[j], u_hi[j])
+            iters = max(0, math.ceil(math.log(tol[j] / (2.0 * step[j])) / math.log(_INVPHI)))
+
+            def Hj(v: Array, j: int = j) -> Array:
+                w = u.copy()
+                w[j] = v
+                return _finite_or_inf(H(w))
+
+            c = b - _INVPHI * (b - a)
+            d = a + _INVPHI * (b - a)
+            hc, hd = Hj(c), Hj(d)
+            for _ in range(iters):
+                left = hc < hd  # a minimizer lies in [a, d]
+                a = np.where(left, a, c)
+                b = np.where(left, d, b)
+                c_new = np.where(left, b - _INVPHI * (b - a), d)
+                d_new = np.where(left, c, a + _INVPHI * (b - a))
+                hp = Hj(np.where(left, c_new, d_new))
+                hc, hd = np.where(left, hp, hd), np.where(left, hc, hp)
+                c, d = c_new, d_new
+            v = np.where(hc < hd, c, d)
+            hv = np.minimum(hc, hd)
+            better = hv < h_u
+            u[j] = np.where(better, v, u[j])
+            h_u = np.where(better, hv, h_u)
+    return u

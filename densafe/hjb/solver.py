@@ -6,8 +6,10 @@ For a fixed policy ``u`` the upwind scheme gives one linear system (MATH.md)
 
     (\\kappa I - A_u) V = C_u + \\sigma 1_{X_d},
 
-a nonsingular M-matrix. Policy iteration alternates one solve of it with the exact
-minimization of the upwind Hamiltonian (:mod:`densafe.hjb.improve`).
+a nonsingular M-matrix. Policy iteration alternates one solve of it with the
+minimization of the upwind Hamiltonian (:mod:`densafe.hjb.improve`): exact where the
+dynamics are affine and the cost quadratic in the input (typed, or detected by probing
+plain callables), else a lattice search refined by golden-section search.
 
 References
 ----------
@@ -19,6 +21,7 @@ Optim. 42 (2004).
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -26,14 +29,36 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
-from densafe.hjb.improve import improve_affine_quadratic, improve_by_search
-from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
+from densafe.hjb.improve import (
+    AffineQuadraticModel,
+    improve_by_search,
+    improve_model,
+    input_lattice,
+    probe_affine_quadratic,
+    refine_search,
+)
+from densafe.hjb.linsolve import (
+    LinearSolveInfo,
+    LinearSolverSettings,
+    StencilSystem,
+    solve_linear,
+)
 from densafe.hjb.operator import UpwindStencil, forward_backward_differences
 from densafe.problem import ControlAffine, Cost, Dynamics, QuadraticCost, as_input_box
 
-__all__ = ["HJBSettings", "HJBSolution", "solve_hjb", "evaluate_policy", "penalty_field"]
+__all__ = [
+    "HJBSettings",
+    "HJBSolution",
+    "PolicyEvaluationError",
+    "evaluate_policy",
+    "penalty_field",
+    "solve_hjb",
+]
 
 Array = NDArray[np.float64]
+
+
+IMPROVEMENTS = ("auto", "exact", "search")
 
 
 @dataclass(frozen=True)
@@ -47,18 +72,39 @@ class HJBSettings:
     policy_tol : float
         Converged when, after an evaluation solved to full accuracy, no node's greedy
         input moves by more than ``policy_tol * (u_hi - u_lo)``: V is then the value of
-        its own greedy policy, so neither changes any more.
+        its own greedy policy, so neither changes any more. With the search path the
+        greedy input is only resolved to the refinement tolerance, so the test uses
+        ``max(policy_tol, 2 * refine_tol)`` there (``policy_tol`` alone without refinement).
     inexact : bool
         Solve early evaluations loosely (relative residual ``0.1 x`` the last relative
         value change, never looser than 1e-3); the last evaluation is always solved to
         ``linear.rtol``.
     n_candidates : int
-        Inputs per axis of the lattice searched when the fast exact path does not apply.
+        Inputs per axis of the lattice searched when the exact step does not apply.
     exact : bool or None
-        Force (True) or forbid (False) the exact control-affine/quadratic minimization;
-        None picks it when the dynamics are :class:`ControlAffine` and the cost
-        :class:`QuadraticCost`.
+        Deprecated: use ``improvement``. True means ``improvement="exact"``, False
+        ``improvement="search"``.
     linear : LinearSolverSettings
+    improvement : {"auto", "exact", "search"}
+        How the upwind Hamiltonian is minimized (:mod:`densafe.hjb.improve`).
+        ``"exact"``: the exact affine-quadratic step, from :class:`ControlAffine` dynamics
+        with a :class:`QuadraticCost` (``"typed-exact"``) or, for any other callables,
+        from the form recovered by probing them once on the grid nodes
+        (:func:`~densafe.hjb.improve.probe_affine_quadratic`, ``"probed-exact"``); a
+        failed probe raises ValueError. ``"search"``: the input lattice, then refinement.
+        ``"auto"`` (default): ``"exact"`` where it applies, else ``"search"``.
+    refine : bool
+        Refine the best lattice input by golden-section search per input axis within the
+        neighbouring lattice cells (``"search"`` path only).
+    refine_tol : float or None
+        Final bracket width of the refinement, as a fraction of ``u_hi - u_lo`` per axis.
+        None (default) ties it to the grid: ``0.01 * min_k spacing_k / (hi_k - lo_k)``, a
+        hundredth of the finest relative grid spacing, so the input error adds at most a
+        percent of an ``O(h)`` step to ``H`` where ``H`` is Lipschitz in ``u``.
+    probe_rtol : float
+        Tolerance of the probe's affine/quadratic identities, relative to the values' scale.
+    probe_samples : int
+        Random inputs per node with which the probe checks the identities.
     """
 
     max_iter: int = 50
@@ -67,6 +113,11 @@ class HJBSettings:
     n_candidates: int = 21
     exact: bool | None = None
     linear: LinearSolverSettings = field(default_factory=LinearSolverSettings)
+    improvement: str = "auto"
+    refine: bool = True
+    refine_tol: float | None = None
+    probe_rtol: float = 1e-8
+    probe_samples: int = 4
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -75,6 +126,34 @@ class HJBSettings:
             raise ValueError(f"`policy_tol` must be non-negative, got {self.policy_tol}")
         if self.n_candidates < 2:
             raise ValueError(f"`n_candidates` must be at least 2, got {self.n_candidates}")
+        if self.improvement not in IMPROVEMENTS:
+            raise ValueError(
+                f"`improvement` must be one of {IMPROVEMENTS}, got {self.improvement!r}"
+            )
+        if self.refine_tol is not None and not 0 < self.refine_tol < 1:
+            raise ValueError(f"`refine_tol` must lie in (0, 1) or be None, got {self.refine_tol}")
+        if not 0 < self.probe_rtol < 1:
+            raise ValueError(f"`probe_rtol` must lie in (0, 1), got {self.probe_rtol}")
+        if self.probe_samples < 1:
+            raise ValueError(f"`probe_samples` must be at least 1, got {self.probe_samples}")
+        if not isinstance(self.linear, LinearSolverSettings):
+            raise TypeError(
+                f"`linear` must be a LinearSolverSettings, got {type(self.linear).__name__}"
+            )
+        if self.exact is not None:
+            mode = "exact" if self.exact else "search"
+            warnings.warn(
+                f"HJBSettings(exact={self.exact}) is deprecated; use "
+                f"HJBSettings(improvement={mode!r})",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+            if self.improvement not in ("auto", mode):
+                raise ValueError(
+                    f"`exact={self.exact}` contradicts `improvement={self.improvement!r}`"
+                )
+            object.__setattr__(self, "improvement", mode)
+            object.__setattr__(self, "exact", None)  # mapped: `dataclasses.replace` stays quiet
 
 
 @dataclass
@@ -86,7 +165,8 @@ class HJBSolution:
     value : ndarray, shape grid.shape
     policy : ndarray, shape (m, *grid.shape)
     converged : bool
-        The policy and the value stopped changing within the tolerances.
+        The policy and the value stopped changing within the tolerances AND the last
+        linear solve met ``settings.linear.rtol`` (never True otherwise).
     message : str
     iterations : int
         Policy evaluations done.
@@ -98,6 +178,15 @@ class HJBSolution:
         Krylov iterations of each solve.
     timings : dict
         Seconds spent in ``assembly``, ``linear``, ``improvement`` and ``total``.
+    linear_converged : bool
+        The last evaluation was solved to the full tolerance ``settings.linear.rtol``.
+    linear_residual : float
+        Its true relative residual ``||b - M V|| / ||b||``.
+    improvement : str
+        The improvement path that ran: ``"typed-exact"``, ``"probed-exact"``,
+        ``"search"`` (lattice and refinement) or ``"lattice"`` (no refinement).
+    improvement_detail : str
+        Why that path: the probe's verdict, the lattice and the refinement tolerance.
     """
 
     grid: Grid
@@ -111,6 +200,34 @@ class HJBSolution:
     policy_change: list[float]
     linear_iterations: list[int]
     timings: dict[str, float]
+    linear_converged: bool = False
+    linear_residual: float = float("nan")
+    improvement: str = ""
+    improvement_detail: str = ""
+
+
+class PolicyEvaluationError(RuntimeError):
+    """:func:`evaluate_policy` could not solve its linear system to the tolerance.
+
+    Attributes
+    ----------
+    value : ndarray, shape grid.shape
+        The unconverged iterate (do not use it as the policy's value).
+    info : LinearSolveInfo
+        What the solve did (method, iterations, residual).
+    rtol : float
+        The tolerance it missed.
+    """
+
+    def __init__(self, value: Array, info: LinearSolveInfo, rtol: float) -> None:
+        self.value = value
+        self.info = info
+        self.rtol = rtol
+        super().__init__(
+            f"evaluate_policy: the linear solve ({info.method}) missed its tolerance: "
+            f"relative residual {info.residual:.3e} > rtol {rtol:.1e} after "
+            f"{info.iterations} iterations; raise `linear.maxiter` or use method='direct'"
+        )
 
 
 def penalty_field(grid: Grid, sigma: ArrayLike | None, danger: ArrayLike | None) -> Array:
@@ -182,7 +299,8 @@ class _Evaluator:
 
     def solve(
         self, drift: Array, rhs: Array, V0: Array | None, rtol: float | None = None
-    ) -> tuple[Array, float, int, float, float]:
+    ) -> tuple[Array, LinearSolveInfo, float, float]:
+        """``V, info, assembly seconds, solve seconds``; solver errors propagate."""
         t0 = time.perf_counter()
         sysm = self.system(drift)
         t1 = time.perf_counter()
@@ -191,7 +309,7 @@ class _Evaluator:
             rtol=rtol,
         )
         t2 = time.perf_counter()
-        return V.reshape(self.grid.shape), info.residual, info.iterations, t1 - t0, t2 - t1
+        return V.reshape(self.grid.shape), info, t1 - t0, t2 - t1
 
 
 def evaluate_policy(
@@ -208,6 +326,11 @@ def evaluate_policy(
 ) -> Array:
     """Value of a fixed grid policy: solve ``(kappa I - A_u) V = C_u + sigma 1_Xd``.
 
+    The solve must reach ``linear.rtol``: a value is returned only then. A solve that
+    stops short (``linear.maxiter`` reached) raises :class:`PolicyEvaluationError`, which
+    carries the unconverged iterate and the solver's :class:`LinearSolveInfo`; a diverging
+    solve raises the linear solver's own error.
+
     Parameters
     ----------
     policy : array_like, shape (m, *grid.shape)
@@ -215,6 +338,11 @@ def evaluate_policy(
     Returns
     -------
     ndarray, shape grid.shape
+
+    Raises
+    ------
+    PolicyEvaluationError
+        When the linear solve missed its tolerance.
     """
     k = _check_kappa(kappa)
     u = np.asarray(policy, dtype=float)
@@ -222,13 +350,95 @@ def evaluate_policy(
         u = u[None]
     if u.shape[1:] != grid.shape:
         raise ValueError(f"`policy` must have shape (m, *{grid.shape}), got {u.shape}")
+    lin = linear or LinearSolverSettings()
     pen = penalty_field(grid, sigma, danger)
     x = grid.points()
     f, c = _eval_fields(grid, x, dynamics, cost, u)
-    ev = _Evaluator(grid, k, linear or LinearSolverSettings())
+    ev = _Evaluator(grid, k, lin)
     V0 = None if initial_value is None else np.asarray(initial_value, dtype=float)
-    V, *_ = ev.solve(f, c + pen, V0)
+    if V0 is not None and V0.shape != grid.shape:
+        raise ValueError(f"`initial_value` must have shape {grid.shape}, got {V0.shape}")
+    V, info, _, _ = ev.solve(f, c + pen, V0)
+    if not (info.converged and np.all(np.isfinite(V))):
+        raise PolicyEvaluationError(V, info, lin.rtol)
     return V
+
+
+class _Improver:
+    """One improvement strategy, chosen once per solve: ``improve(V, current) -> u``."""
+
+    name: str
+    detail: str
+    resolution: float  # the policy change, relative to the input range, it cannot resolve
+
+    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
+        raise NotImplementedError
+
+
+class _ExactImprover(_Improver):
+    def __init__(self, model: AffineQuadraticModel, lo: Array, hi: Array, name: str,
+                 detail: str) -> None:
+        self.model, self.lo, self.hi = model, lo, hi
+        self.name, self.detail, self.resolution = name, detail, 0.0
+
+    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
+        return improve_model(self.model, Dp, Dm, self.lo, self.hi, current)
+
+
+class _SearchImprover(_Improver):
+    def __init__(self, x: Array, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array,
+                 n_candidates: int, refine_tol: float | None, detail: str) -> None:
+        self.x, self.dynamics, self.cost, self.lo, self.hi = x, dynamics, cost, lo, hi
+        self.candidates = input_lattice(lo, hi, n_candidates)
+        span = hi - lo
+        self.step = span / (n_candidates - 1)
+        self.tol = None if refine_tol is None else refine_tol * span
+        self.name = "lattice" if refine_tol is None else "search"
+        self.resolution = 0.0 if refine_tol is None else 2.0 * refine_tol
+        lat = f"lattice of {n_candidates} inputs per axis"
+        self.detail = detail + (
+            f"; {lat}" if refine_tol is None
+            else f"; {lat}, golden-section refinement to {refine_tol:.2g} of the input range"
+        )
+
+    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
+        u = improve_by_search(self.x, self.dynamics, self.cost, Dp, Dm, self.candidates, current)
+        if self.tol is None:
+            return u
+        m = self.lo.size
+        return refine_search(self.x, self.dynamics, self.cost, Dp, Dm, u, self.lo, self.hi,
+                             self.step, self.tol, sweeps=1 if m == 1 else 2)
+
+
+def _choose_improver(
+    grid: Grid, x: Array, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array, st: HJBSettings
+) -> _Improver:
+    m = lo.size
+    typed = isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
+    if isinstance(cost, QuadraticCost) and cost.n_inputs != m:
+        raise ValueError(f"`cost.R` is {cost.n_inputs}x{cost.n_inputs} but the box has {m} inputs")
+    why = "improvement='search' requested"
+    if st.improvement != "search":
+        if typed:
+            assert isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
+            model = AffineQuadraticModel.from_typed(x, dynamics, cost, lo, hi)
+            return _ExactImprover(model, lo, hi, "typed-exact",
+                                  "ControlAffine dynamics and a QuadraticCost")
+        probe = probe_affine_quadratic(x, dynamics, cost, lo, hi, rtol=st.probe_rtol,
+                                       samples=st.probe_samples)
+        if probe.model is not None:
+            return _ExactImprover(probe.model, lo, hi, "probed-exact", "probed: " + probe.message)
+        if st.improvement == "exact":
+            raise ValueError(
+                f"`settings.improvement='exact'` needs dynamics affine and a cost quadratic "
+                f"(and convex) in u, but probing found: {probe.message}"
+            )
+        why = "probe failed: " + probe.message
+    tol = st.refine_tol
+    if tol is None:
+        tol = 0.01 * float(np.min(grid.spacing / (grid.hi - grid.lo)))
+    return _SearchImprover(x, dynamics, cost, lo, hi, st.n_candidates,
+                           tol if st.refine else None, why)
 
 
 def solve_hjb(
@@ -252,11 +462,9 @@ def solve_hjb(
     ----------
     grid : Grid
     dynamics : callable
-        ``F(x, u)``: ``(n, *grid.shape), (m, *grid.shape) -> (n, *grid.shape)``. A
-        :class:`~densafe.problem.ControlAffine` enables the exact improvement step.
+        ``F(x, u)``: ``(n, *grid.shape), (m, *grid.shape) -> (n, *grid.shape)``.
     cost : callable
-        ``C(x, u) -> grid.shape``. A :class:`~densafe.problem.QuadraticCost` enables the
-        exact improvement step.
+        ``C(x, u) -> grid.shape``.
     kappa : float
         Discount rate, ``> 0``.
     u_lo, u_hi : array_like, shape (m,)
@@ -275,6 +483,18 @@ def solve_hjb(
     Returns
     -------
     HJBSolution
+        ``converged`` is True only when the policy is a fixed point AND the last linear
+        solve met ``settings.linear.rtol``; ``improvement`` names the path that ran.
+
+    Notes
+    -----
+    The improvement step (``settings.improvement``, :mod:`densafe.hjb.improve`) is exact
+    when the dynamics are affine and the cost quadratic in ``u``: given as
+    :class:`~densafe.problem.ControlAffine` and :class:`~densafe.problem.QuadraticCost`,
+    or, for plain callables, detected and recovered by probing them once on the nodes.
+    Otherwise it searches a lattice of inputs and refines the best one by golden-section
+    search. Every path never increases the upwind Hamiltonian over the present policy, so
+    ``V`` decreases monotonically from one evaluation to the next.
 
     Examples
     --------
@@ -284,13 +504,20 @@ def solve_hjb(
     >>> sol = solve_hjb(grid, dynamics=ControlAffine.linear([[-1.0]], [[1.0]]),
     ...                 cost=QuadraticCost.lqr([[1.0]], [[1.0]]), kappa=0.5,
     ...                 u_lo=[-2.0], u_hi=[2.0])
-    >>> sol.converged
-    True
+    >>> sol.converged, sol.improvement
+    (True, 'typed-exact')
+    >>> plain = solve_hjb(grid, dynamics=lambda x, u: -x + u,
+    ...                   cost=lambda x, u: x[0] ** 2 + u[0] ** 2, kappa=0.5,
+    ...                   u_lo=[-2.0], u_hi=[2.0])
+    >>> plain.improvement, bool(np.allclose(plain.value, sol.value))
+    ('probed-exact', True)
     """
     t_start = time.perf_counter()
     if not isinstance(grid, Grid):
         raise ValueError(f"`grid` must be a densafe.Grid, got {type(grid).__name__}")
     st = settings or HJBSettings()
+    if not isinstance(st, HJBSettings):
+        raise TypeError(f"`settings` must be an HJBSettings, got {type(st).__name__}")
     k = _check_kappa(kappa)
     lo, hi = as_input_box(u_lo, u_hi)
     m = lo.size
@@ -303,35 +530,30 @@ def solve_hjb(
     V = None if initial_value is None else np.asarray(initial_value, dtype=float)
     if V is not None and (V.shape != grid.shape or not np.all(np.isfinite(V))):
         raise ValueError(f"`initial_value` must be finite with shape {grid.shape}")
-    exact = st.exact
-    structured = isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
-    if exact is None:
-        exact = structured
-    elif exact and not structured:
-        raise ValueError("`settings.exact=True` needs ControlAffine dynamics and a QuadraticCost")
-    if structured and isinstance(cost, QuadraticCost) and cost.n_inputs != m:
-        raise ValueError(f"`cost.R` is {cost.n_inputs}x{cost.n_inputs} but the box has {m} inputs")
-    candidates = _lattice(lo, hi, st.n_candidates)
+    u_init = None
+    if initial_policy is not None:
+        u_init = np.asarray(initial_policy, dtype=float)
+        if u_init.ndim == grid.ndim:
+            u_init = u_init[None]
+        if u_init.shape != (m,) + grid.shape:
+            raise ValueError(
+                f"`initial_policy` must have shape {(m,) + grid.shape}, got {u_init.shape}"
+            )
     # validate the callables' shapes and values once, before any minimization or solve
     probe = np.broadcast_to(np.clip(0.0, lo, hi).reshape((m,) + (1,) * grid.ndim),
                             (m,) + grid.shape)
     _eval_fields(grid, x, dynamics, cost, np.ascontiguousarray(probe))
+    t0 = time.perf_counter()
+    improver = _choose_improver(grid, x, dynamics, cost, lo, hi, st)
+    t_imp = time.perf_counter() - t0
 
     def improve(Vf: Array, current: Array | None) -> Array:
         Dp, Dm = forward_backward_differences(grid, Vf)
-        if exact:
-            assert isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
-            return improve_affine_quadratic(x, dynamics, cost, Dp, Dm, lo, hi, current)
-        return improve_by_search(x, dynamics, cost, Dp, Dm, candidates, current)
+        return improver.improve(Dp, Dm, current)
 
-    t_imp = 0.0
-    if initial_policy is not None:
-        u = np.asarray(initial_policy, dtype=float)
-        if u.ndim == grid.ndim:
-            u = u[None]
-        if u.shape != (m,) + grid.shape:
-            raise ValueError(f"`initial_policy` must have shape {(m,) + grid.shape}, got {u.shape}")
-        u = np.clip(u, lo.reshape((m,) + (1,) * grid.ndim), hi.reshape((m,) + (1,) * grid.ndim))
+    if u_init is not None:
+        bshape = (m,) + (1,) * grid.ndim
+        u = np.clip(u_init, lo.reshape(bshape), hi.reshape(bshape))
     else:
         t0 = time.perf_counter()
         u = improve(np.zeros(grid.shape) if V is None else V, None)
@@ -340,12 +562,15 @@ def solve_hjb(
 
     ev = _Evaluator(grid, k, st.linear)
     span = np.maximum(hi - lo, 1e-300).reshape((m,) + (1,) * grid.ndim)
+    pol_tol = max(st.policy_tol, improver.resolution)
     res_hist: list[float] = []
     lin_its: list[int] = []
     dV_hist: list[float] = []
     du_hist: list[float] = []
     t_asm = t_lin = 0.0
     converged = False
+    lin_ok = False
+    info: LinearSolveInfo | None = None
     rel_change = 1.0
     it = 0
     message = f"policy iteration stopped at max_iter={st.max_iter} before converging"
@@ -354,11 +579,23 @@ def solve_hjb(
         rtol = st.linear.rtol
         if st.inexact:
             rtol = max(rtol, min(1e-3, 0.1 * rel_change))
-        V_new, res, lits, ta, tl = ev.solve(f, c + pen, V, rtol)
+        try:
+            V_new, info, ta, tl = ev.solve(f, c + pen, V, rtol)
+        except Exception as err:
+            err.add_note(f"densafe.solve_hjb: in policy evaluation {it} on a grid of "
+                         f"{grid.size} nodes (linear rtol {rtol:.1e})")
+            raise
+        if not np.all(np.isfinite(V_new)):
+            raise FloatingPointError(
+                f"solve_hjb: policy evaluation {it}: the linear solver ({info.method}) "
+                f"returned non-finite values (relative residual {info.residual:.3e})"
+            )
         t_asm += ta
         t_lin += tl
-        res_hist.append(res)
-        lin_its.append(lits)
+        res_hist.append(info.residual)
+        lin_its.append(info.iterations)
+        # the evaluation counts as exact only when solved to the full tolerance
+        lin_ok = bool(info.converged and rtol <= st.linear.rtol)
         scale = max(1.0, float(np.max(np.abs(V_new))))
         dV = float(np.max(np.abs(V_new - V))) if V is not None else float("inf")
         dV_hist.append(dV)
@@ -371,19 +608,33 @@ def solve_hjb(
         t_imp += time.perf_counter() - t0
         du = float(np.max(np.abs(u_new - u) / span))
         du_hist.append(du)
-        if du <= st.policy_tol and rtol <= st.linear.rtol:
+        if du <= pol_tol and lin_ok:
             # the greedy policy of V is the policy V was computed for: a fixed point
             converged = True
             message = (
                 f"policy iteration converged in {it} evaluations "
-                f"(last value change {dV:.3g}, policy change {du:.3g} of the input range)"
+                f"(last value change {dV:.3g}, policy change {du:.3g} of the input range, "
+                f"linear residual {info.residual:.2g})"
             )
             break
-        if du <= st.policy_tol:
-            rel_change = 0.0  # policy settled: the next evaluation is solved to full accuracy
+        if du <= pol_tol:
+            # policy settled: solve the next evaluation to full accuracy, warm-started
+            rel_change = 0.0
+            if not lin_ok:
+                continue  # same policy: keep u, the next solve continues from V
         u = u_new
         f, c = _eval_fields(grid, x, dynamics, cost, u)
-    assert V is not None
+    assert V is not None and info is not None
+    if not converged and not lin_ok:
+        why = (
+            "a loose early solve of inexact policy iteration" if info.converged
+            else f"it stopped after {info.iterations} iterations of {info.method}: raise "
+                 f"`linear.maxiter`"
+        )
+        message += (
+            f"; the last linear solve is above the linear tolerance: relative residual "
+            f"{info.residual:.3e} > {st.linear.rtol:.1e} ({why})"
+        )
     total = time.perf_counter() - t_start
     return HJBSolution(
         grid=grid,
@@ -397,11 +648,8 @@ def solve_hjb(
         policy_change=du_hist,
         linear_iterations=lin_its,
         timings={"assembly": t_asm, "linear": t_lin, "improvement": t_imp, "total": total},
+        linear_converged=lin_ok,
+        linear_residual=float(info.residual),
+        improvement=improver.name,
+        improvement_detail=improver.detail,
     )
-
-
-def _lattice(lo: Array, hi: Array, n: int) -> Array:
-    axes = [np.linspace(lo[j], hi[j], n) if hi[j] > lo[j] else np.array([lo[j]])
-            for j in range(lo.size)]
-    mesh = np.meshgrid(*axes, indexing="ij")
-    return np.stack([g.ravel() for g in mesh], axis=1)
