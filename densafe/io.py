@@ -15,7 +15,8 @@ from numpy.typing import NDArray
 from densafe.grid import Grid
 
 __all__ = [
-    "atomic_savez", "atomic_write_text", "atomic_write_json", "load_npz", "read_result_file",
+    "atomic_savez", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "load_npz",
+    "read_result_file",
     "remove_orphans",
     "grid_from_axes",
 ]
@@ -78,6 +79,13 @@ def atomic_savez(path: str | os.PathLike[str], **arrays: Any) -> Path:
             raise ValueError(f"array {k!r} has dtype object; it would need pickle")
         clean[k] = a
     _atomic(p, lambda fh: np.savez_compressed(fh, **clean), "wb")  # type: ignore[arg-type]
+    return p
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (a figure, say)."""
+    p = Path(path)
+    _atomic(p, lambda fh: fh.write(data), "wb")
     return p
 
 

@@ -201,9 +201,9 @@ def load_policy(path: str | os.PathLike[str], *, outside: str = "clamp") -> Grid
 
     Examples
     --------
-    >>> u = load_policy("out/segway")                         # doctest: +SKIP
-    >>> u(np.array([-1.5, 0.0, 0.0, 0.0]))                    # doctest: +SKIP
-    array([3.1])
+    >>> u = load_policy("out/run")                         # doctest: +SKIP
+    >>> u(np.array([-1.5, 0.0, 0.0]))                         # doctest: +SKIP
+    array([0.42])
     """
     _, _, grid, table = read_result_file(os.fspath(path))
     return GridPolicy(grid, table, outside)

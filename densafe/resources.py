@@ -18,7 +18,7 @@ __all__ = [
 ]
 
 #: Peak bytes per grid node of one HJB solve with a scalar input (policy iteration with the
-#: ILU(0)-BiCGSTAB solver, measured on the Segway grid), plus ``8 * (2n + 1)`` per state
+#: ILU(0)-BiCGSTAB solver, measured on a 148k-node 4-D grid), plus ``8 * (2n + 1)`` per state
 #: dimension for the stencil tables; the estimate of :func:`hjb_bytes`.
 HJB_BYTES_PER_NODE = 300
 

@@ -303,11 +303,14 @@ def _write_checkpoint(ckdir: Path, state: dict[str, Any], fingerprint: str,
         arrays.update(value=state["V"], policy=state["u"])
     if state["bandwidth"] is not None:
         arrays["bandwidth"] = np.asarray(state["bandwidth"], dtype=float)
+    if state.get("pending") and state.get("rho") is not None:
+        arrays["density"] = state["rho"]  # the last iteration's step 5 is still to be taken
     atomic_savez(ckdir / f"{CHECKPOINT}.npz", **arrays)
     atomic_write_json(ckdir / f"{CHECKPOINT}.json", {
         "iteration": state["k"], "fingerprint": fingerprint, "fingerprint_parts": parts,
         "settings": settings, "beta": state["beta"], "scale": state["scale"],
         "prev_fraction": state["prev_fraction"], "history": state["history"],
+        "pending_ascent": bool(state.get("pending") and state.get("rho") is not None),
     })
 
 
@@ -357,9 +360,17 @@ def _read_checkpoint(ckdir: Path, fingerprint: str, parts: dict[str, str],
         v = meta.get(key)
         if not isinstance(v, int | float) or not (math.isfinite(v) and v > 0):
             raise ValueError(f"{side}: `{key}` must be positive and finite, got {v!r}")
+    rho = None
+    if meta.get("pending_ascent"):
+        rho = z.get("density")
+        if rho is None or rho.shape != grid.shape or not np.all(np.isfinite(rho)):
+            raise ValueError(f"{npz}: `density` must be finite with shape {grid.shape}")
+        if not hist or "danger_fraction" not in hist[-1]:
+            raise ValueError(f"{side}: a pending step needs the last history record")
     return {"k": k, "sigma": sigma, "V": V, "u": u, "history": hist,
             "bandwidth": z.get("bandwidth"), "beta": float(meta["beta"]),
-            "scale": float(meta["scale"]), "prev_fraction": meta.get("prev_fraction")}
+            "scale": float(meta["scale"]), "prev_fraction": meta.get("prev_fraction"),
+            "pending": rho is not None, "rho": rho}
 
 
 @contextmanager
@@ -526,7 +537,9 @@ def synthesize(
     vol = grid.cell_volume
     x = grid.points()
     m = problem.u_lo.size
-    settings_desc = st.to_dict() | {
+    # what changes the iterates; max_iter and checkpoint_every may differ on resume
+    settings_desc = {k: v for k, v in st.to_dict().items()
+                     if k not in ("max_iter", "checkpoint_every")} | {
         "density_options": {k: v for k, v in opts.items() if k != "danger"}}
     parts = _fingerprint_parts(grid, problem, settings_desc)
     fp = _fingerprint(parts)
@@ -535,7 +548,7 @@ def synthesize(
     state: dict[str, Any] = {
         "k": 0, "sigma": np.zeros(grid.shape), "V": None, "u": None, "history": [],
         "bandwidth": opts.get("bandwidth"), "beta": float(st.alpha), "scale": None,
-        "prev_fraction": None,
+        "prev_fraction": None, "pending": False, "rho": None,
     }
     if resume:
         assert ckdir is not None
@@ -547,6 +560,13 @@ def synthesize(
                 f"the checkpoint is at iteration {state['k']}: raise `max_iter` to go on")
     if state["scale"] is None:
         state["scale"] = cost_scale(problem, grid) if st.step == "auto" else 1.0
+    if state["pending"]:
+        # the run stopped (max_iter) after step 4: take its step 5 now, as an
+        # uninterrupted run would have
+        last = state["history"][-1]
+        state["sigma"] = _ascent(st, state, np.where(danger, state["rho"] - st.rho_max, 0.0),
+                                 float(last["danger_fraction"]))
+        state["pending"], state["rho"] = False, None
     k0 = state["k"]
 
     def checkpoint() -> None:
@@ -635,6 +655,7 @@ def synthesize(
                 history.append(record)
                 state["k"] += 1
                 state["V"], state["u"] = sol.value, sol.policy
+                state["pending"], state["rho"] = True, rho
                 if callback is not None:
                     callback(state["k"], record)
                 if bar is not None:
@@ -644,11 +665,13 @@ def synthesize(
                 checks = _checks(st, fraction, excess, n_bad, kde, dens, traj, sol, mass)
                 # step 7: the stopping test on the density just computed
                 if density_ok and n_bad == 0:
+                    state["pending"], state["rho"] = False, None  # done: no step 5
                     break
                 if state["k"] >= st.max_iter:
                     break  # keep sigma consistent with the policy it produced
                 # step 5: projected ascent on sigma over X_d
                 state["sigma"] = _ascent(st, state, viol, fraction)
+                state["pending"], state["rho"] = False, None
                 if ckdir is not None and state["k"] % st.checkpoint_every == 0:
                     checkpoint()
     except KeyboardInterrupt:

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
+import densafe.hjb.linsolve as linsolve
 from densafe.grid import Grid
-from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
+from densafe.hjb.linsolve import (
+    LinearSolverError,
+    LinearSolverSettings,
+    StencilSystem,
+    solve_linear,
+)
 from densafe.hjb.operator import UpwindStencil
 
 SHAPES = [(40,), (13, 11), (7, 9, 6), (5, 6, 4, 5)]
@@ -107,19 +115,72 @@ def test_reports_non_convergence(pre: str) -> None:
     assert info.iterations <= 2
     assert info.residual == pytest.approx(true, rel=1e-6)
     assert info.residual > 1e-12
+    assert "NOT converged" in info.message and "maxiter = 2" in info.message
 
 
-def test_auto_ordering_reduces_iterations_on_rotation() -> None:
-    # a 2-D spiral (closed-loop rotation): "auto" must not be worse than natural order
-    shape = (60, 60)
-    sysm = random_system(shape, 11, kappa=0.2)
+def _reflected(sysm: StencilSystem, flips: tuple[bool, ...]) -> tuple[StencilSystem, np.ndarray]:
+    """The same matrix with its nodes in the reflected order: its natural order is the
+    original's reflected order."""
+    perm, cols = linsolve._reflection_maps(sysm.shape, flips)
+    return StencilSystem(sysm.S[perm][:, cols], sysm.shape), perm
+
+
+def _natural_fill_score(sysm: StencilSystem) -> float:
+    n = sysm.nd
+    W = linsolve._fill_weights(sysm.S, sysm.offsets, 1)
+    return float(W[:n, n + 1 :].sum())
+
+
+def segway_like(shape: tuple[int, ...]) -> StencilSystem:
+    """A 4-D closed loop shaped like the Segway's (two coupled oscillators)."""
+    grid = Grid([-1.0] * 4, [1.0] * 4, shape)
+    x = grid.points()
+    f = np.stack([2 * x[1], 3 * x[2] - x[1], 2 * x[3], -5 * x[2] - 2 * x[3] + x[0]])
+    return StencilSystem.from_drift(UpwindStencil(grid), f, 0.2)
+
+
+def test_auto_ordering_against_every_reflection() -> None:
+    # brute force over all 16 reflections of a Segway-like 4-D flow: the reflection matters
+    # here (measured 15 to 29 iterations) and "auto" must land at the best
+    sysm = segway_like((14, 12, 11, 10))
     b = np.ones(sysm.size)
     its = {}
-    for ordering in ("auto", "natural"):
-        _, info = solve_linear(sysm, b, settings=LinearSolverSettings(ordering=ordering))
+    for flips in itertools.product((False, True), repeat=4):
+        rs, perm = _reflected(sysm, flips)
+        _, info = solve_linear(rs, b[perm], settings=LinearSolverSettings(ordering="natural"))
         assert info.converged
-        its[ordering] = info.iterations
-    assert its["auto"] <= its["natural"] + 2
+        its[flips] = info.iterations
+    _, auto = solve_linear(sysm, b, settings=LinearSolverSettings(ordering="auto"))
+    assert auto.converged
+    assert its[sysm._ilu["auto"].flips] == auto.iterations  # same factorization
+    assert auto.iterations <= min(its.values()) + 1
+    assert auto.iterations <= 0.7 * its[(False,) * 4]  # a real reduction over natural
+
+
+def test_auto_ordering_makes_ilu_exact_for_one_way_flow() -> None:
+    # drift (-, +): in natural order L and U both couple; reflecting axis 1 puts every
+    # coupling in L, so ILU(0) is exact and one iteration suffices
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (80, 80))
+    x = grid.points()
+    f = np.stack([-2 + 0.8 * np.sin(3 * x[1]), 3 + 0.8 * np.cos(2 * x[0])])
+    sysm = StencilSystem.from_drift(UpwindStencil(grid), f, 0.2)
+    b = np.ones(sysm.size)
+    _, auto = solve_linear(sysm, b, settings=LinearSolverSettings(ordering="auto"))
+    _, nat = solve_linear(sysm, b, settings=LinearSolverSettings(ordering="natural"))
+    assert auto.converged and nat.converged
+    assert auto.iterations <= 2 and nat.iterations >= 10
+
+
+@pytest.mark.parametrize("shape,seed", [((16, 15, 14), 3), ((10, 9, 8, 7), 5), ((60, 60), 11)])
+def test_auto_ordering_minimizes_the_fill_estimate(shape: tuple[int, ...], seed: int) -> None:
+    # brute force: score the natural order of every reflected system (all 2^n, including
+    # the full reversal, which is NOT equivalent); auto's choice must be the minimum
+    sysm = random_system(shape, seed, kappa=0.2)
+    sysm.setup("ilu0", "auto")
+    chosen = sysm._ilu["auto"].flips
+    scores = {fl: _natural_fill_score(_reflected(sysm, fl)[0])
+              for fl in itertools.product((False, True), repeat=len(shape))}
+    assert scores[chosen] <= min(scores.values()) * (1 + 1e-9)
 
 
 def test_rejects_bad_settings() -> None:
@@ -130,3 +191,86 @@ def test_rejects_bad_settings() -> None:
     sysm = random_system((4, 4), 0)
     with pytest.raises(ValueError):
         solve_linear(sysm, np.ones(3))
+
+
+def test_rejects_unknown_names_everywhere() -> None:
+    sysm = random_system((4, 4), 0)
+    with pytest.raises(ValueError, match="preconditioner"):
+        sysm.setup("foo")
+    with pytest.raises(ValueError, match="ordering"):
+        sysm.setup("ilu0", "rcm")
+    with pytest.raises(ValueError, match="ordering"):
+        sysm.setup("jacobi", "rcm")
+    with pytest.raises(ValueError, match="method"):
+        LinearSolverSettings(method="gmres")
+    with pytest.raises(ValueError, match="divtol"):
+        LinearSolverSettings(divtol=1.0)
+    with pytest.raises(ValueError, match="rtol"):
+        solve_linear(sysm, np.ones(sysm.size), rtol=0.0)
+    with pytest.raises(ValueError, match="`b`"):
+        solve_linear(sysm, np.full(sysm.size, np.nan))
+    with pytest.raises(TypeError, match="settings"):
+        solve_linear(sysm, np.ones(sysm.size), settings="jacobi")  # type: ignore[arg-type]
+
+
+def badly_scaled(seed: int = 0) -> StencilSystem:
+    """An advection M-matrix with 20 diagonal entries replaced by +-1e-10: Jacobi scales
+    those rows by 1e10 and the old solver's residual grew to 1e152 without raising."""
+    rng = np.random.default_rng(seed)
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (30, 30))
+    x = grid.points()
+    f = rng.normal(size=(2, 30, 30))
+    f[0] += 10 * x[1]
+    f[1] -= 10 * x[0]
+    S = UpwindStencil(grid).system_values(f, 0.5)
+    idx = rng.choice(S.shape[0], 20, replace=False)
+    S[idx, 2] = 1e-10 * rng.choice([-1.0, 1.0], 20)
+    return StencilSystem(S, grid.shape)
+
+
+def test_diverging_solve_raises_and_names_the_solver() -> None:
+    sysm = badly_scaled()
+    b = np.ones(sysm.size)
+    st = LinearSolverSettings(preconditioner="jacobi")
+    with pytest.raises(LinearSolverError, match="bicgstab\\+jacobi") as exc:
+        solve_linear(sysm, b, settings=st)
+    err = exc.value
+    assert isinstance(err, RuntimeError)
+    assert err.method == "bicgstab+jacobi"
+    assert 1 <= err.iteration < st.maxiter  # caught early, not after maxiter
+    assert err.residual > st.divtol
+    # the ILU(0) path on the same matrix: its pivots break down, it falls back to Jacobi,
+    # and the error says so
+    with pytest.raises(LinearSolverError, match="ilu0 breakdown"):
+        solve_linear(sysm, b)
+    # the same matrix is solved fine by the direct method: the fault is the Krylov solve's
+    x, info = solve_linear(sysm, b, settings=LinearSolverSettings(method="direct"))
+    assert info.converged
+
+
+def test_overflow_raises() -> None:
+    sysm = random_system((12, 11), 1)
+    S = sysm.S.copy()
+    S[5, sysm.nd] = 1e-200  # Jacobi scales by 1e200: the inner products overflow
+    with pytest.raises(LinearSolverError, match="non-finite"):
+        solve_linear(StencilSystem(S, sysm.shape), np.ones(sysm.size),
+                     settings=LinearSolverSettings(preconditioner="jacobi"))
+
+
+def test_ilu_breakdown_falls_back_to_jacobi_and_says_so() -> None:
+    # a symmetric tridiagonal, diagonal 1, off-diagonals -0.6: not diagonally dominant,
+    # ILU(0) = LU meets a negative pivot at row 5; the matrix is nonsingular
+    n = 12
+    S = np.zeros((n, 3))
+    S[:, 1] = 1.0
+    S[1:, 0] = -0.6
+    S[:-1, 2] = -0.6
+    sysm = StencilSystem(S, (n,))
+    sysm.setup("ilu0", "natural")
+    assert sysm._ilu["natural"].broke_down
+    b = np.linspace(1.0, 2.0, n)
+    x, info = solve_linear(sysm, b, settings=LinearSolverSettings(ordering="natural",
+                                                                  rtol=1e-12))
+    assert info.method == "bicgstab+jacobi (ilu0 breakdown)"
+    assert info.converged
+    np.testing.assert_allclose(sysm.to_csr() @ x, b, atol=1e-10)

@@ -4,7 +4,7 @@ The matrix is kept in *stencil form*: a table ``S`` of shape ``(N, 2n+1)`` whose
 are the coefficients of the neighbours at ``offsets`` (see
 :class:`densafe.hjb.operator.UpwindStencil`); a missing neighbour has coefficient 0.
 All kernels below walk that table (or tables derived from it) directly, with no CSR
-index arrays.
+index arrays; on periodic axes a short COO list of seam couplings rides along (below).
 
 Methods (``LinearSolverSettings.method``):
 
@@ -21,21 +21,34 @@ Methods (``LinearSolverSettings.method``):
     The quality of ILU(0) for this non-symmetric, advection-dominated M-matrix depends
     on the node ordering. Axis permutations of a lexicographic ordering leave ILU(0) of a
     (2n+1)-point stencil unchanged, but axis *reflections* do not (on the Segway grid the
-    iteration count varies from 18 to 33 over the 16 reflections). With
+    iteration count varies from 16 to 32 over the 16 reflections). With
     ``ordering="auto"`` (default) the reflection is chosen by a cheap estimate of the fill
     that ILU(0) drops: for each pair of neighbour slots ``(a, c)`` the sampled sum
     ``W[a, c] = sum_i |S[i, a]| |S[k, c]| / (S[k, k] S[i, i])`` (``k`` the slot-``a``
     neighbour of ``i``) is the weight of the fill entry ``(i, k + o_c)`` that a lower
-    slot ``a`` and an upper slot ``c`` create; the reflection minimising the sum of
-    ``W`` over (lower, upper) pairs is used. This is a first-order (pivots replaced by
-    diagonals) estimate of ``||L D~^{-1} U - (that product restricted to the pattern)||``,
-    the ILU(0) error matrix (Saad 2003, sec. 10.3).
+    slot ``a`` and an upper slot ``c`` create; of all ``2^n`` reflections the one
+    minimising the sum of ``W`` over (lower, upper) pairs is used. This is a first-order
+    (pivots replaced by diagonals) estimate of
+    ``||L D~^{-1} U - (that product restricted to the pattern)||``, the ILU(0) error
+    matrix (Saad 2003, sec. 10.3).
 ``"direct"``
     SciPy's sparse LU (SuperLU), for small grids.
 
+**Periodic axes.** On a periodic axis the neighbours across the seam are not at the fixed
+slot offsets. Those couplings (only on the boundary faces of periodic axes) are held as a
+short COO list ``W`` next to the slot table ``S`` of the in-range neighbours; every
+operation (``matvec``, ``residual``, ``to_csr``, ``transpose``, Jacobi, direct) includes
+them. ILU(0) is the factorization of the in-range part: its diagonal is the full diagonal,
+so it is again the ILU(0) of an M-matrix, and Eisenstat's trick applies it to the full
+matrix, ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c) + D~^{-1} W``. With no periodic axis
+the list is empty and no seam work is done.
+
 Whatever the preconditioner, convergence is judged on the TRUE relative residual
 ``||b - M x|| / ||b||``: the Krylov iteration is resumed with a tighter target until it
-is reached or ``maxiter`` is spent.
+is reached or ``maxiter`` is spent. Not reaching it within ``maxiter`` is reported
+(``LinearSolveInfo.converged`` False, with a message), not raised. A solve that diverges
+(a non-finite number, or a residual above ``divtol`` times the larger of ``||b||`` and
+the initial residual) raises :class:`LinearSolverError`, which names the solver.
 
 References
 ----------
@@ -60,9 +73,15 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from densafe.hjb.operator import UpwindStencil
+from densafe.hjb.operator import UpwindStencil, seam_index
 
-__all__ = ["LinearSolverSettings", "LinearSolveInfo", "StencilSystem", "solve_linear"]
+__all__ = [
+    "LinearSolverError",
+    "LinearSolverSettings",
+    "LinearSolveInfo",
+    "StencilSystem",
+    "solve_linear",
+]
 
 Array = NDArray[np.float64]
 
@@ -91,6 +110,14 @@ class LinearSolverSettings:
         Node ordering of ILU(0): ``"natural"`` is the grid's lexicographic order,
         ``"auto"`` (default) the axis reflection of it with the least estimated dropped
         fill (see the module docstring).
+    divtol : float
+        Divergence test: a Krylov residual above ``divtol`` times the larger of ``||b||``
+        and the initial residual raises :class:`LinearSolverError` (default 1e10).
+        BiCGSTAB's residual is erratic: on an advection-dominated 420k-node system
+        BiCGSTAB + Jacobi spikes to 9.5e4 and still converges, so PETSc's ``dtol = 1e5``
+        would stop good solves. A spike of ``1e10`` leaves at most about 6 correct digits
+        (the attainable accuracy is about ``eps * max_k ||r_k||``), so nothing is lost by
+        stopping there.
     """
 
     method: str = "bicgstab"
@@ -98,6 +125,7 @@ class LinearSolverSettings:
     rtol: float = 1e-8
     maxiter: int = 2000
     ordering: str = "auto"
+    divtol: float = 1e10
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -110,13 +138,37 @@ class LinearSolverSettings:
             raise ValueError(f"`ordering` must be one of {ORDERINGS}, got {self.ordering!r}")
         if not 0 < self.rtol < 1:
             raise ValueError(f"`rtol` must lie in (0, 1), got {self.rtol}")
+        if isinstance(self.maxiter, bool) or not isinstance(self.maxiter, int | np.integer):
+            raise TypeError(f"`maxiter` must be an int, got {self.maxiter!r}")
         if self.maxiter < 1:
             raise ValueError(f"`maxiter` must be at least 1, got {self.maxiter}")
+        if not self.divtol > 1:
+            raise ValueError(f"`divtol` must be above 1, got {self.divtol}")
 
 
 @dataclass
 class LinearSolveInfo:
-    """What one linear solve did."""
+    """What one linear solve did.
+
+    Attributes
+    ----------
+    method : str
+        ``"direct"``, ``"bicgstab+ilu0"``, ``"bicgstab+jacobi"``, or
+        ``"bicgstab+jacobi (ilu0 breakdown)"`` when ILU(0) had a non-positive pivot and the
+        solve fell back to Jacobi.
+    iterations : int
+        Krylov iterations (1 for ``"direct"``, 0 for a warm start that already met ``rtol``).
+    residual : float
+        The true ``||b - M x|| / ||b||`` (0 for ``b = 0``).
+    converged : bool
+        ``residual <= rtol``.
+    setup_time, solve_time : float
+        Seconds in the preconditioner set-up (or factorization) and in the solve.
+    residual_history : list of float
+        The Krylov recurrence's relative residuals.
+    message : str
+        One line saying what happened.
+    """
 
     method: str
     iterations: int
@@ -125,6 +177,30 @@ class LinearSolveInfo:
     setup_time: float
     solve_time: float
     residual_history: list[float] = field(default_factory=list)
+    message: str = ""
+
+
+class LinearSolverError(RuntimeError):
+    """A linear solve that diverged or failed (not merely unconverged within ``maxiter``).
+
+    Attributes
+    ----------
+    method : str
+        The solver, as in :attr:`LinearSolveInfo.method`.
+    iteration : int
+        The Krylov iteration at which it was detected (0 for ``"direct"``).
+    residual : float
+        The relative residual at that point (may be ``inf`` or ``nan``).
+    """
+
+    def __init__(self, method: str, iteration: int, residual: float, reason: str) -> None:
+        self.method = method
+        self.iteration = int(iteration)
+        self.residual = float(residual)
+        super().__init__(
+            f"linear solver {method} failed at iteration {iteration}: {reason} "
+            f"(relative residual {residual:.3e})"
+        )
 
 
 # ---------------------------------------------------------------------------- kernels
@@ -295,6 +371,73 @@ def _eisenstat(Lh, Uh, st, c, v, t, y, out):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, fastmath=_FM)
+def _eisenstat_seam(Lh, Uh, st, c, wr, wc, wv, v, t, y, out):  # type: ignore[no-untyped-def]
+    """:func:`_eisenstat` for a matrix with seam couplings ``W`` (periodic axes).
+
+    ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c) + D~^{-1} W``, so with
+    ``t = (I + Uh)^{-1} v`` the product is ``t + (I + Lh)^{-1} (v + c t + D~^{-1} W t)``.
+    ``(wr, wc, wv)`` is ``D~^{-1} W`` in COO form, sorted by row: the forward sweep picks
+    up row ``i``'s seam terms when it reaches ``i`` (all of ``t`` is known by then).
+    """
+    N, nd = Lh.shape
+    last = nd - 1
+    s0 = st[0]
+    lo = N - s0 if N > s0 else 0
+    prev = 0.0
+    for i in range(N - 1, lo - 1, -1):
+        s = v[i]
+        for a in range(last):
+            j = i + st[a]
+            if j < N:
+                s -= Uh[i, a] * t[j]
+        prev = s - Uh[i, last] * prev
+        t[i] = prev
+    for i in range(lo - 1, -1, -1):
+        s = v[i]
+        for a in range(last):
+            s -= Uh[i, a] * t[i + st[a]]
+        prev = s - Uh[i, last] * prev
+        t[i] = prev
+    ne = wr.shape[0]
+    e = 0
+    m = s0 if s0 < N else N
+    prev = 0.0
+    for i in range(m):
+        ti = t[i]
+        s = v[i] + c[i] * ti
+        while e < ne and wr[e] == i:
+            s += wv[e] * t[wc[e]]
+            e += 1
+        for a in range(last):
+            j = i - st[a]
+            if j >= 0:
+                s -= Lh[i, a] * y[j]
+        prev = s - Lh[i, last] * prev
+        y[i] = prev
+        out[i] = ti + prev
+    for i in range(m, N):
+        ti = t[i]
+        s = v[i] + c[i] * ti
+        while e < ne and wr[e] == i:
+            s += wv[e] * t[wc[e]]
+            e += 1
+        for a in range(last):
+            s -= Lh[i, a] * y[i - st[a]]
+        prev = s - Lh[i, last] * prev
+        y[i] = prev
+        out[i] = ti + prev
+    return out
+
+
+@numba.njit(cache=True)
+def _seam_add(rows, cols, vals, x, out, sign):  # type: ignore[no-untyped-def]
+    """``out[rows] += sign * vals * x[cols]`` (the seam part of a product; rows may repeat)."""
+    for e in range(rows.shape[0]):
+        out[rows[e]] += sign * vals[e] * x[cols[e]]
+    return out
+
+
+@numba.njit(cache=True, fastmath=_FM)
 def _true_norm2(Lh, st, D, r):  # type: ignore[no-untyped-def]
     """``||D~ (I + Lh) r||^2``: the true residual of the split system's residual ``r``."""
     N, nd = Lh.shape
@@ -432,19 +575,19 @@ def _reflect_vector(v: Array, shape: tuple[int, ...], flips: tuple[bool, ...]) -
 def _choose_reflection(S: Array, offs: NDArray[np.int64], n: int) -> tuple[bool, ...]:
     """The axis reflection with the least estimated ILU(0) dropped fill (module docstring).
 
-    Reflecting every axis reverses the whole order, which swaps the roles of L and U; the
-    estimate is symmetric under it, so only ``2^(n-1)`` candidates (axis 0 kept) are
-    scored. Ties keep the natural order.
+    All ``2^n`` reflections are scored (a sum over a ``(2n+1)^2`` table each). Reflecting
+    every axis reverses the whole order, which turns the LU into a UL factorization: the
+    fill then runs through different intermediate nodes, so the estimate is *not*
+    symmetric under it (measured: 4% fewer iterations in total over 33 test systems than
+    scoring half the set, 21 -> 20 on the Segway). Ties keep the earlier candidate, the
+    natural order first.
     """
     N, K = S.shape
-    if n == 1:
-        return (False,)
     step = max(1, N // _FILL_SAMPLES)
     W = _fill_weights(S, offs, step)
     best: tuple[bool, ...] = (False,) * n
     best_score = np.inf
-    for rest in itertools.product((False, True), repeat=n - 1):
-        flips = (False,) + rest
+    for flips in itertools.product((False, True), repeat=n):
         lower = np.zeros(K, dtype=bool)
         for k in range(n):
             lower[K - 1 - k if flips[k] else k] = True
@@ -458,7 +601,11 @@ def _choose_reflection(S: Array, offs: NDArray[np.int64], n: int) -> tuple[bool,
 
 @dataclass
 class _ILU0:
-    """ILU(0) of the system in a reflected node order, in unit-triangular form."""
+    """ILU(0) of the system in a reflected node order, in unit-triangular form.
+
+    ``seam_rows, seam_cols, seam_vals`` hold ``D~^{-1} W`` in the reflected order (COO,
+    sorted by row); all empty without periodic axes.
+    """
 
     flips: tuple[bool, ...]
     strides: NDArray[np.int64]
@@ -467,6 +614,14 @@ class _ILU0:
     c: Array
     Lh: Array
     Uh: Array
+    seam_rows: NDArray[np.int64]
+    seam_cols: NDArray[np.int64]
+    seam_vals: Array
+
+    @property
+    def broke_down(self) -> bool:
+        """A non-positive or non-finite pivot: not the ILU(0) of an M-matrix."""
+        return not (bool(np.all(self.D > 0)) and bool(np.all(np.isfinite(self.dinv))))
 
 
 class StencilSystem:
@@ -475,46 +630,156 @@ class StencilSystem:
     Parameters
     ----------
     S : ndarray, shape (N, 2n+1)
-        Coefficients at ``offsets``; zero where the neighbour is missing.
+        Slot table: ``S[i, a]`` is the coefficient of row ``i``'s neighbour in slot ``a``
+        (:class:`densafe.hjb.operator.UpwindStencil`): in range at flat offset
+        ``offsets[a]``, or across the seam of a periodic axis. It must be zero in a slot
+        whose neighbour lies past a bounded edge.
     shape : tuple of int
         The grid shape (``prod(shape) == N``).
+    periodic : sequence of bool, optional
+        Which axes wrap around (default: none), as ``Grid.periodic``.
+
+    Attributes
+    ----------
+    S : ndarray, shape (N, 2n+1)
+        The in-range part: seam slots are zero here.
+    seam_rows, seam_slots, seam_cols : ndarray of int64, shape (E,)
+    seam_vals : ndarray, shape (E,)
+        The seam couplings ``W`` (COO, sorted by row then column): entry
+        ``(seam_rows[e], seam_cols[e])`` is ``seam_vals[e]``, from slot ``seam_slots[e]``.
+    diagonal : ndarray, shape (N,)
     """
 
-    def __init__(self, S: Array, shape: tuple[int, ...]) -> None:
+    def __init__(
+        self, S: Array, shape: tuple[int, ...], periodic: tuple[bool, ...] | None = None
+    ) -> None:
+        shape_t = tuple(int(k) for k in shape)
+        n = len(shape_t)
+        per = (False,) * n if periodic is None else tuple(bool(p) for p in periodic)
+        if len(per) != n:
+            raise ValueError(f"`periodic` must have {n} entries (one per axis), got {periodic!r}")
+        S = np.asarray(S, dtype=float)
+        N = int(np.prod(shape_t, dtype=np.int64))
+        if S.shape != (N, 2 * n + 1):
+            raise ValueError(
+                f"`S` must have shape (prod(shape), 2n+1) = {(N, 2 * n + 1)}, got {S.shape}"
+            )
+        if not np.all(np.isfinite(S)):
+            raise ValueError("`S` must be finite")
+        St = S.reshape(shape_t + (2 * n + 1,))
+        for k in range(n):
+            if not per[k] and (np.any(np.take(St[..., k], 0, axis=k))
+                               or np.any(np.take(St[..., 2 * n - k], -1, axis=k))):
+                raise ValueError(
+                    f"`S` must be zero in the slots past the edge of bounded axis {k}"
+                )
+        rows, slots, cols = seam_index(shape_t, per)
+        if rows.size:
+            S = np.array(S, copy=True)
+            vals = S[rows, slots]
+            S[rows, slots] = 0.0
+        else:
+            vals = np.zeros(0)
+        self._init(S, shape_t, per, rows, slots, cols, vals)
+
+    def _init(
+        self,
+        S: Array,
+        shape: tuple[int, ...],
+        periodic: tuple[bool, ...],
+        rows: NDArray[np.int64],
+        slots: NDArray[np.int64],
+        cols: NDArray[np.int64],
+        vals: Array,
+    ) -> None:
         self.S = np.ascontiguousarray(S, dtype=float)
-        self.shape = tuple(int(s) for s in shape)
-        self.nd = len(self.shape)
-        self.offsets = _offsets(self.shape)
-        if self.S.shape != (int(np.prod(self.shape)), 2 * self.nd + 1):
-            raise ValueError(f"`S` must have shape (prod(shape), 2n+1), got {self.S.shape}")
+        self.shape = shape
+        self.nd = len(shape)
+        self.periodic = periodic
+        self.offsets = _offsets(shape)
+        self.seam_rows = np.ascontiguousarray(rows, dtype=np.int64)
+        self.seam_slots = np.ascontiguousarray(slots, dtype=np.int64)
+        self.seam_cols = np.ascontiguousarray(cols, dtype=np.int64)
+        self.seam_vals = np.ascontiguousarray(vals, dtype=float)
         self._ilu: dict[str, _ILU0] = {}
         self.diagonal = np.ascontiguousarray(self.S[:, self.nd])
 
     @classmethod
+    def _from_parts(
+        cls,
+        S: Array,
+        shape: tuple[int, ...],
+        periodic: tuple[bool, ...],
+        rows: NDArray[np.int64],
+        slots: NDArray[np.int64],
+        cols: NDArray[np.int64],
+        vals: Array,
+    ) -> StencilSystem:
+        """No checks: ``S`` is already the in-range table and ``(rows, ...)`` the seam."""
+        obj = cls.__new__(cls)
+        obj._init(S, shape, periodic, rows, slots, cols, vals)
+        return obj
+
+    @classmethod
     def from_drift(cls, stencil: UpwindStencil, drift: Array, kappa: float) -> StencilSystem:
-        """``kappa I - A_u`` for the closed-loop ``drift`` (n, *grid.shape) on ``stencil``."""
-        S = -stencil.slot_values(drift)
-        S[:, stencil.grid.ndim] += kappa
-        return cls(S, stencil.grid.shape)
+        """``kappa I - A_u`` for the closed-loop ``drift`` (n, *grid.shape) on ``stencil``.
+
+        Built by :meth:`UpwindStencil.system_values`, the same builder as
+        :func:`densafe.hjb.operator.system_matrix`, so ``to_csr()`` equals that matrix.
+        """
+        g = stencil.grid
+        S = stencil.system_values(drift, kappa)
+        rows, slots, cols = stencil.seam
+        if rows.size:
+            vals = S[rows, slots]
+            S[rows, slots] = 0.0
+        else:
+            vals = np.zeros(0)
+        return cls._from_parts(S, g.shape, g.periodic, rows, slots, cols, vals)
 
     @property
     def size(self) -> int:
         return self.S.shape[0]
 
+    @property
+    def has_seam(self) -> bool:
+        """Whether there are seam couplings (some axis is periodic)."""
+        return self.seam_rows.size > 0
+
+    def table(self) -> Array:
+        """The full slot table ``(N, 2n+1)``, seam coefficients in their slots (a copy)."""
+        T = self.S.copy()
+        T[self.seam_rows, self.seam_slots] = self.seam_vals
+        return T
+
     def matvec(self, x: Array) -> Array:
-        return _matvec(self.S, self.offsets, x, np.empty_like(x))
+        """``M @ x`` for ``x`` of shape (N,)."""
+        x = np.ascontiguousarray(x, dtype=float)
+        out = _matvec(self.S, self.offsets, x, np.empty_like(x))
+        if self.has_seam:
+            _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, 1.0)
+        return out
 
     def residual(self, x: Array, b: Array) -> Array:
-        return _residual(self.S, self.offsets, x, b, np.empty_like(x))
+        """``b - M @ x``."""
+        x = np.ascontiguousarray(x, dtype=float)
+        out = _residual(self.S, self.offsets, x, np.ascontiguousarray(b, dtype=float),
+                        np.empty_like(x))
+        if self.has_seam:
+            _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, -1.0)
+        return out
 
     def to_csr(self) -> sp.csr_matrix:
-        return _stencil_to_csr(self.S, self.offsets)
+        """The matrix in CSR form (seam entries included; zero off-diagonals dropped)."""
+        return _stencil_to_csr(self.S, self.offsets, self.seam_rows, self.seam_cols,
+                               self.seam_vals)
 
     def transpose(self) -> StencilSystem:
         """The transposed system, again in stencil form (the discrete adjoint's matrix).
 
         Entry ``(i, i + o_a)`` is ``S[i, a]``; in the transpose it sits in row ``i + o_a`` at
-        the mirror offset ``-o_a``.
+        the mirror offset ``-o_a``. A seam entry ``(i, j)`` of slot ``a`` becomes the seam
+        entry ``(j, i)`` of the mirror slot.
         """
         N, K = self.S.shape
         T = np.zeros_like(self.S)
@@ -525,15 +790,25 @@ class StencilSystem:
                 T[off:, b] = self.S[: N - off, a]
             else:
                 T[: N + off, b] = self.S[-off:, a]
-        return StencilSystem(T, self.shape)
+        rows, cols, slots = self.seam_cols, self.seam_rows, K - 1 - self.seam_slots
+        order = np.lexsort((cols, rows))
+        return StencilSystem._from_parts(T, self.shape, self.periodic, rows[order],
+                                         slots[order], cols[order], self.seam_vals[order])
 
     # ---------------------------------------------------------------- preconditioners
     def setup(self, preconditioner: str, ordering: str = "auto") -> None:
-        """Build (once) the preconditioner; ``ordering`` as in :class:`LinearSolverSettings`."""
-        if preconditioner != "ilu0" or ordering in self._ilu:
-            return
+        """Build (once) the preconditioner; ``ordering`` as in :class:`LinearSolverSettings`.
+
+        ``"jacobi"`` needs no set-up. Unknown names raise ``ValueError``.
+        """
+        if preconditioner not in PRECONDITIONERS:
+            raise ValueError(
+                f"`preconditioner` must be one of {PRECONDITIONERS}, got {preconditioner!r}"
+            )
         if ordering not in ORDERINGS:
             raise ValueError(f"`ordering` must be one of {ORDERINGS}, got {ordering!r}")
+        if preconditioner != "ilu0" or ordering in self._ilu:
+            return
         n = self.nd
         if ordering == "auto":
             flips = _choose_reflection(self.S, self.offsets, n)
@@ -542,15 +817,34 @@ class StencilSystem:
         perm, cols = _reflection_maps(self.shape, flips)
         D, dinv, c, Lh, Uh = _ilu0_tables(self.S, perm, cols, self.offsets, n)
         strides = np.ascontiguousarray(self.offsets[n + 1 :][::-1])  # s_0 > ... > s_{n-1}
-        self._ilu[ordering] = _ILU0(flips, strides, D, dinv, c, Lh, Uh)
+        # the seam part in the reflected order (perm is an involution: old -> new too),
+        # scaled by the pivots: D~^{-1} W
+        wr = perm[self.seam_rows]
+        wc = perm[self.seam_cols]
+        order = np.lexsort((wc, wr))
+        wr, wc = np.ascontiguousarray(wr[order]), np.ascontiguousarray(wc[order])
+        wv = np.ascontiguousarray(self.seam_vals[order] * dinv[wr])
+        self._ilu[ordering] = _ILU0(flips, strides, D, dinv, c, Lh, Uh, wr, wc, wv)
 
 
-def _stencil_to_csr(S: Array, offs: NDArray[np.int64]) -> sp.csr_matrix:
+def _stencil_to_csr(
+    S: Array,
+    offs: NDArray[np.int64],
+    seam_rows: NDArray[np.int64],
+    seam_cols: NDArray[np.int64],
+    seam_vals: Array,
+) -> sp.csr_matrix:
     N, K = S.shape
     rows = np.repeat(np.arange(N), K).reshape(N, K)
     cols = rows + offs[None, :]
     keep = (S != 0.0) | (offs[None, :] == 0)
-    return sp.csr_matrix((S[keep], (rows[keep], cols[keep])), shape=(N, N))
+    sk = seam_vals != 0.0
+    r = np.concatenate([rows[keep], seam_rows[sk]])
+    c = np.concatenate([cols[keep], seam_cols[sk]])
+    v = np.concatenate([S[keep], seam_vals[sk]])
+    M = sp.csr_matrix((v, (r, c)), shape=(N, N))
+    M.sort_indices()
+    return M
 
 
 # ---------------------------------------------------------------------- the solvers
@@ -579,67 +873,145 @@ def solve_linear(
     x : ndarray, shape (N,)
     info : LinearSolveInfo
         ``info.residual`` is the true ``||b - M x|| / ||b||`` (0 for ``b = 0``);
-        ``info.converged`` says whether it is at most the tolerance.
+        ``info.converged`` says whether it is at most the tolerance. Running out of
+        ``maxiter`` is reported there, not raised.
+
+    Raises
+    ------
+    LinearSolverError
+        The solve diverged (non-finite numbers, or a residual above ``settings.divtol``
+        times the larger of ``||b||`` and the initial residual), or SuperLU failed.
+    ValueError
+        Bad shapes, non-finite ``b`` or ``x0``, a bad ``rtol``, or (Jacobi) a zero diagonal.
     """
+    if not isinstance(system, StencilSystem):
+        raise TypeError(f"`system` must be a StencilSystem, got {type(system).__name__}")
     st = settings or LinearSolverSettings()
-    tol = st.rtol if rtol is None else rtol
+    if not isinstance(st, LinearSolverSettings):
+        raise TypeError(f"`settings` must be a LinearSolverSettings, got {type(st).__name__}")
+    tol = st.rtol if rtol is None else float(rtol)
+    if not 0 < tol < 1:
+        raise ValueError(f"`rtol` must lie in (0, 1), got {rtol}")
     b = np.ascontiguousarray(b, dtype=float)
     if b.shape != (system.size,):
         raise ValueError(f"`b` must have shape ({system.size},), got {b.shape}")
-    bnorm = float(np.sqrt(_dot(b, b)))
-    if st.method == "direct":
-        t0 = time.perf_counter()
-        lu = spla.splu(system.to_csr().tocsc())
-        t1 = time.perf_counter()
-        x = np.asarray(lu.solve(b))
-        t2 = time.perf_counter()
-        rt = system.residual(x, b)
-        res = float(np.sqrt(_dot(rt, rt))) / bnorm if bnorm > 0 else 0.0
-        return x, LinearSolveInfo("direct", 1, res, res <= tol, t1 - t0, t2 - t1, [res])
-    t0 = time.perf_counter()
-    pre = st.preconditioner
-    ilu = None
-    if pre == "ilu0":
-        system.setup("ilu0", st.ordering)
-        ilu = system._ilu[st.ordering]
-        if not (np.all(ilu.D > 0) and np.all(np.isfinite(ilu.dinv))):
-            pre, ilu = "jacobi", None  # not an M-matrix: ILU(0) may break down
-    t1 = time.perf_counter()
+    if not np.all(np.isfinite(b)):
+        raise ValueError("`b` must be finite")
     if x0 is not None:
         x0 = np.ascontiguousarray(x0, dtype=float)
         if x0.shape != b.shape:
             raise ValueError(f"`x0` must have shape {b.shape}, got {x0.shape}")
-        r0 = system.residual(x0, b)
-        res0 = float(np.sqrt(_dot(r0, r0))) / bnorm if bnorm > 0 else 0.0
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("`x0` must be finite")
+    bnorm = float(np.sqrt(_dot(b, b)))
+
+    def rel(r: Array) -> float:
+        return float(np.sqrt(_dot(r, r))) / bnorm if bnorm > 0 else 0.0
+
+    def info(method: str, its: int, res: float, t_set: float, t_sol: float,
+             hist: list[float]) -> LinearSolveInfo:
+        ok = res <= tol
+        if ok:
+            msg = f"{method}: converged in {its} iterations, residual {res:.2e} <= {tol:g}"
+        else:
+            msg = (f"{method}: NOT converged, residual {res:.2e} > rtol = {tol:g} after "
+                   f"{its} iterations (maxiter = {st.maxiter})")
+        return LinearSolveInfo(method=method, iterations=its, residual=res, converged=ok,
+                               setup_time=t_set, solve_time=t_sol, residual_history=hist,
+                               message=msg)
+
+    if st.method == "direct":
+        t0 = time.perf_counter()
+        try:
+            lu = spla.splu(system.to_csr().tocsc())
+        except RuntimeError as err:  # "Factor is exactly singular"
+            raise LinearSolverError("direct", 0, np.inf, f"SuperLU: {err}") from err
+        t1 = time.perf_counter()
+        x = np.asarray(lu.solve(b))
+        t2 = time.perf_counter()
+        res = rel(system.residual(x, b))
+        if not (np.all(np.isfinite(x)) and np.isfinite(res)):
+            raise LinearSolverError("direct", 0, res, "non-finite solution")
+        return x, info("direct", 1, res, t1 - t0, t2 - t1, [res])
+    t0 = time.perf_counter()
+    pre = st.preconditioner
+    method = f"bicgstab+{pre}"
+    ilu = None
+    if pre == "ilu0":
+        system.setup("ilu0", st.ordering)
+        ilu = system._ilu[st.ordering]
+        if ilu.broke_down:  # not an M-matrix: ILU(0) broke down
+            ilu, method = None, "bicgstab+jacobi (ilu0 breakdown)"
+    if ilu is None:
+        d = system.diagonal
+        if not np.all(d != 0.0):
+            raise ValueError("`system` has a zero diagonal entry: Jacobi cannot scale it")
+    t1 = time.perf_counter()
+    if x0 is not None:
+        res0 = rel(system.residual(x0, b))
         if res0 <= tol:  # already converged: keep the warm start exactly
             t2 = time.perf_counter()
-            return x0.copy(), LinearSolveInfo(
-                f"bicgstab+{pre}", 0, res0, True, t1 - t0, t2 - t1, [res0]
-            )
+            return x0.copy(), info(method, 0, res0, t1 - t0, t2 - t1, [res0])
     if ilu is not None:
-        x, its, hist = _solve_eisenstat(system, ilu, b, x0, tol, st.maxiter)
+        x, its, hist = _solve_eisenstat(system, ilu, b, x0, tol, st.maxiter, st.divtol, method)
     else:
-        x, its, hist = _solve_jacobi(system, b, x0, tol, st.maxiter)
+        x, its, hist = _solve_jacobi(system, b, x0, tol, st.maxiter, st.divtol, method)
     t2 = time.perf_counter()
-    rt = system.residual(x, b)
-    res = float(np.sqrt(_dot(rt, rt))) / bnorm if bnorm > 0 else 0.0
-    return x, LinearSolveInfo(f"bicgstab+{pre}", its, res, res <= tol, t1 - t0, t2 - t1, hist)
+    res = rel(system.residual(x, b))
+    if not np.isfinite(res):
+        raise LinearSolverError(method, its, res, "non-finite solution")
+    return x, info(method, its, res, t1 - t0, t2 - t1, hist)
 
 
 def _solve_jacobi(
-    system: StencilSystem, b: Array, x0: Array | None, rtol: float, maxiter: int
+    system: StencilSystem,
+    b: Array,
+    x0: Array | None,
+    rtol: float,
+    maxiter: int,
+    divtol: float,
+    name: str,
 ) -> tuple[Array, int, list[float]]:
-    """BiCGSTAB on ``A D^{-1} y = b``, ``x = D^{-1} y``: its residual is the true one."""
+    """BiCGSTAB on ``A D^{-1} y = b``, ``x = D^{-1} y``.
+
+    Its residual is the true one in exact arithmetic; the recurrence drifts from it in
+    floating point, so, as for ILU(0), the true residual is checked at the end and the
+    iteration resumed with a tighter target until it is reached or ``maxiter`` is spent.
+    """
     d = system.diagonal
     tmp = np.empty_like(b)
+    seam = system.has_seam
+    wr, wc, wv = system.seam_rows, system.seam_cols, system.seam_vals
 
     def op(v: Array, out: Array) -> Array:
         np.divide(v, d, out=tmp)
-        return _matvec(system.S, system.offsets, tmp, out)
+        _matvec(system.S, system.offsets, tmp, out)
+        if seam:
+            _seam_add(wr, wc, wv, tmp, out, 1.0)
+        return out
 
-    y0 = None if x0 is None else x0 * d
-    y, its, hist = _bicgstab(op, b, y0, rtol, maxiter)
-    return y / d, its, hist
+    bnorm = float(np.sqrt(_dot(b, b)))
+    if bnorm == 0.0:
+        return np.zeros_like(b), 0, [0.0]
+    y = None if x0 is None else x0 * d
+    target = rtol
+    its_total = 0
+    hist: list[float] = []
+    x = np.zeros_like(b)
+    for _ in range(8):
+        y, its, h = _bicgstab(op, b, y, target, maxiter - its_total, divtol=divtol, name=name,
+                              its_before=its_total)
+        its_total += its
+        hist.extend(h)
+        x = y / d
+        r = system.residual(x, b)
+        true = float(np.sqrt(_dot(r, r))) / bnorm
+        if not np.isfinite(true):
+            raise LinearSolverError(name, its_total, true, "non-finite true residual")
+        if true <= rtol or its_total >= maxiter:
+            break
+        target *= 0.5 * rtol / true  # the recurrence drifted from the true residual
+    return x, its_total, hist
 
 
 def _solve_eisenstat(
@@ -649,6 +1021,8 @@ def _solve_eisenstat(
     x0: Array | None,
     rtol: float,
     maxiter: int,
+    divtol: float,
+    name: str,
 ) -> tuple[Array, int, list[float]]:
     """BiCGSTAB on the split ILU(0)-preconditioned system, applied by Eisenstat's trick.
 
@@ -661,9 +1035,15 @@ def _solve_eisenstat(
     Lh, Uh, strides, c = ilu.Lh, ilu.Uh, ilu.strides, ilu.c
     t = np.empty_like(b)
     yb = np.empty_like(b)
+    if ilu.seam_rows.size:
+        wr, wc, wv = ilu.seam_rows, ilu.seam_cols, ilu.seam_vals
 
-    def op(v: Array, out: Array) -> Array:
-        return _eisenstat(Lh, Uh, strides, c, v, t, yb, out)
+        def op(v: Array, out: Array) -> Array:
+            return _eisenstat_seam(Lh, Uh, strides, c, wr, wc, wv, v, t, yb, out)
+    else:
+
+        def op(v: Array, out: Array) -> Array:
+            return _eisenstat(Lh, Uh, strides, c, v, t, yb, out)
 
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
@@ -683,12 +1063,15 @@ def _solve_eisenstat(
     hist: list[float] = []
     x = np.zeros_like(b)
     for _ in range(8):
-        y, its, h = _bicgstab(op, bhat, y, target, maxiter - its_total, true_norm)
+        y, its, h = _bicgstab(op, bhat, y, target, maxiter - its_total, true_norm,
+                              divtol=divtol, name=name, its_before=its_total)
         its_total += its
         hist.extend(h)
         x = _reflect_vector(_unit_upper(Uh, strides, y, np.empty_like(y)), shape, flips)
         r = system.residual(x, b)
         true = float(np.sqrt(_dot(r, r))) / bnorm
+        if not np.isfinite(true):
+            raise LinearSolverError(name, its_total, true, "non-finite true residual")
         if true <= rtol or its_total >= maxiter:
             break
         target *= 0.5 * rtol / true  # the recurrence drifted from the true residual
@@ -702,6 +1085,10 @@ def _bicgstab(
     rtol: float,
     maxiter: int,
     true_norm: Callable[[Array], float] | None = None,
+    *,
+    divtol: float = 1e10,
+    name: str = "bicgstab",
+    its_before: int = 0,
 ) -> tuple[Array, int, list[float]]:
     """Unpreconditioned BiCGSTAB (van der Vorst 1992) on ``op(x) = b``.
 
@@ -711,6 +1098,9 @@ def _bicgstab(
     only where the ratio of the two norms last seen predicts convergence. Vector work runs
     in small fused numba kernels (five passes per iteration): BLAS threads that spin
     between calls starve the main thread on a busy two-core machine.
+
+    Raises :class:`LinearSolverError` (naming ``name``) when a residual is non-finite or
+    exceeds ``divtol * max(1, initial relative residual)``.
     """
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
@@ -724,10 +1114,19 @@ def _bicgstab(
         r = b - op(x, v)
     rr = _dot(r, r)
     hist = [float(np.sqrt(rr)) / bnorm]
+    if not np.isfinite(hist[0]):
+        raise LinearSolverError(name, its_before, hist[0], "non-finite initial residual")
+    limit = divtol * max(1.0, hist[0])
     ratio = 1.0
     if true_norm is not None:
         tn = true_norm(r)
         ratio = tn / max(hist[-1], 1e-300)
+
+    def check(res: float, it: int) -> None:
+        if not res <= limit:  # also catches nan
+            why = "non-finite residual" if not np.isfinite(res) else (
+                f"diverged: residual above divtol = {divtol:g} times its start")
+            raise LinearSolverError(name, its_before + it, res, why)
 
     def done(vec: Array, cheap: float) -> bool:
         nonlocal ratio
@@ -755,6 +1154,7 @@ def _bicgstab(
             r = b - op(x, v)
             rhat = r.copy()
             rho_new = _dot(rhat, r)
+            check(float(np.sqrt(rho_new)) / bnorm, its)
             p[:] = 0.0
             v[:] = 0.0
             rho = alpha = omega = 1.0
@@ -765,21 +1165,31 @@ def _bicgstab(
         _p_update(p, r, v, beta, omega)
         op(p, v)
         rv = _dot(rhat, v)
+        if not np.isfinite(rv):
+            raise LinearSolverError(name, its_before + its, hist[-1],
+                                    "non-finite inner product (overflow)")
         if rv == 0.0:
             rho_new = 0.0
             continue
         alpha = rho / rv
         ss = _s_update(s, r, alpha, v)
         snorm = float(np.sqrt(ss)) / bnorm
+        check(snorm, its)
         if done(s, snorm):
             _axpy(x, alpha, p)
             hist.append(snorm)
             break
         op(s, tv)
         tt, ts = _dot2(tv, s)
+        if not (np.isfinite(tt) and np.isfinite(ts)):
+            raise LinearSolverError(name, its_before + its, snorm,
+                                    "non-finite inner product (overflow)")
         omega = ts / tt if tt > 0 else 0.0
         rr, rho_new = _xr_update(x, r, rhat, alpha, p, omega, s, tv)
         hist.append(float(np.sqrt(rr)) / bnorm)
-        if omega == 0.0 or done(r, hist[-1]):
+        check(hist[-1], its)
+        if done(r, hist[-1]):
             break
+        if omega == 0.0:  # breakdown (t orthogonal to s): restart, as for rho = 0
+            rho_new = 0.0
     return x, its, hist
