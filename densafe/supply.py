@@ -248,25 +248,41 @@ class TruncatedGaussian(Gaussian):
         ``int phi_+ hat_I dx / cell_volume`` (``hat_I`` the multilinear hat function of node
         I), a product of 1-D integrals done by a fine trapezoid rule: the nodal field then
         carries exactly the mass of ``phi_+`` inside the grid, as the adjoint's
-        ``kappa sum(rho) dV = sum(phi) dV = Phi_+`` needs. Otherwise: the pdf at the nodes.
+        ``kappa sum(rho) dV = sum(phi) dV = Phi_+`` needs. On a periodic axis the nodes are
+        ``lo .. hi - dx``, the hat of node ``n-1`` reaches across the seam to node 0, and
+        all of the axis' mass is kept (wrapped into one period). Otherwise: the pdf at the
+        nodes.
         """
         if not self.diagonal:
             return super()._on_grid_raw(grid)
         sd = np.sqrt(np.diag(self.cov))
         factors = []
         for k, ax in enumerate(grid.axes):
-            a, b = max(self.lo[k], ax[0]), min(self.hi[k], ax[-1])
-            w = np.zeros(ax.size)
+            nk = ax.size
+            w = np.zeros(nk)
+            if grid.periodic[k]:
+                # the nodes end at hi - dx; the cell [hi - dx, hi) blends node n-1 with
+                # node 0, and mass beyond one period wraps (as wrapped samples do)
+                a = max(self.lo[k], self.mean[k] - 12.0 * sd[k])
+                b = min(self.hi[k], self.mean[k] + 12.0 * sd[k])
+            else:
+                a, b = max(self.lo[k], ax[0]), min(self.hi[k], ax[-1])
             if b > a:
                 t = np.linspace(a, b, 20_001)
                 dens = stats.norm.pdf(t, loc=self.mean[k], scale=sd[k])
                 q = np.full(t.size, (b - a) / (t.size - 1))
                 q[[0, -1]] *= 0.5  # trapezoid weights
                 pos = (t - ax[0]) / grid.spacing[k]
-                i = np.clip(np.floor(pos).astype(int), 0, ax.size - 2)
+                if grid.periodic[k]:
+                    pos = np.mod(pos, nk)
+                    i = np.minimum(np.floor(pos).astype(int), nk - 1)
+                    j = (i + 1) % nk
+                else:
+                    i = np.clip(np.floor(pos).astype(int), 0, nk - 2)
+                    j = i + 1
                 f = pos - i
                 np.add.at(w, i, dens * q * (1 - f))
-                np.add.at(w, i + 1, dens * q * f)
+                np.add.at(w, j, dens * q * f)
             factors.append(w / grid.spacing[k])
         out = self.intensity * factors[0]
         for w in factors[1:]:
@@ -357,7 +373,9 @@ class SampleSupply(Supply):
     ``sample`` resamples them with replacement. There is no density, so :meth:`pdf` raises
     (the characteristics method needs one); :meth:`on_grid` deposits each sample's rate on
     the ``2^n`` nodes of its cell with multilinear (cloud-in-cell) weights, divided by the
-    cell volume, so that ``sum(on_grid(g)) * g.cell_volume == total`` for samples inside.
+    cell volume, so that ``sum(on_grid(g)) * g.cell_volume == total`` for samples inside
+    (on a periodic axis every sample is inside: it wraps, and the cell past the last node
+    reaches node 0).
 
     Parameters
     ----------
@@ -392,16 +410,21 @@ class SampleSupply(Supply):
         n = self.ndim
         S = self.samples.shape[1]
         t = (self.samples - grid.lo[:, None]) / grid.spacing[:, None]
-        top = np.asarray(grid.shape)[:, None] - 1
-        inside = np.all((t >= 0) & (t <= top), axis=0)
+        shape = np.asarray(grid.shape)[:, None]
+        per = np.asarray(grid.periodic, dtype=bool)[:, None]
+        t = np.where(per, np.mod(t, shape), t)  # periodic axes wrap, past hi - dx too
+        top = shape - 1
+        inside = np.all(per | ((t >= 0) & (t <= top)), axis=0)
         t = t[:, inside]
-        i0 = np.minimum(np.floor(t).astype(np.intp), top - 1)
+        i0 = np.where(per, np.minimum(np.floor(t), top), np.minimum(np.floor(t), top - 1))
+        i0 = i0.astype(np.intp)
         fr = t - i0
         out = np.zeros(grid.size)
         strides = np.asarray(grid.strides)[:, None]
         for corner in range(1 << n):  # 2^n corners, vectorized over samples
             bits = np.array([(corner >> k) & 1 for k in range(n)])[:, None]
             w = np.prod(np.where(bits == 1, fr, 1.0 - fr), axis=0)
-            flat = np.sum((i0 + bits) * strides, axis=0)
+            idx = np.where(per, (i0 + bits) % shape, i0 + bits)  # node 0 follows node n-1
+            flat = np.sum(idx * strides, axis=0)
             np.add.at(out, flat, w)
         return out.reshape(grid.shape) * (self.total / S / grid.cell_volume)

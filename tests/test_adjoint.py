@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
-from scipy.linalg import solve_continuous_lyapunov
+from scipy.linalg import expm, solve_continuous_lyapunov
 
 from densafe.density import density_adjoint, density_kde, rollout, stationary_density
 from densafe.density.rollout import closed_loop
 from densafe.grid import Grid
+from densafe.hjb import evaluate_policy
 from densafe.hjb.operator import system_matrix
 from densafe.policy import GridPolicy
 from densafe.problem import ControlAffine, QuadraticCost
@@ -54,17 +55,19 @@ def test_iterative_solver_and_drift_array():
 
 
 def test_duality_with_hjb_evaluate_policy():
-    hjb = pytest.importorskip("densafe.hjb")
-    if not hasattr(hjb, "evaluate_policy"):
-        pytest.skip("densafe.hjb.evaluate_policy not available")
     rng = np.random.default_rng(3)
     g = Grid([-2, -2], [2, 2], (31, 31))
     table = rng.uniform(-2, 2, (1,) + g.shape)
     sup = Gaussian([0.2, 0.1], 0.2)
-    V = hjb.evaluate_policy(g, DYN, COST, KAPPA, table)
+    out = evaluate_policy(g, DYN, COST, KAPPA, table)
+    V = np.asarray(getattr(out, "value", out))  # an array, or a result object holding it
+    X = g.points()
+    np.testing.assert_allclose(V, _value(g, DYN(X, table), COST(X, table), KAPPA),
+                               rtol=1e-6, atol=1e-8)
     r = density_adjoint(g, DYN, GridPolicy(g, table), sup, KAPPA)
-    C = COST(g.points(), table)
+    C = COST(X, table)
     assert np.sum(r.density * C) == pytest.approx(np.sum(sup.on_grid(g) * V), rel=1e-6)
+    assert r.mass_check is not None and r.mass_check.passed
 
 
 def test_monte_carlo_cost_matches_primal():
@@ -104,18 +107,75 @@ def test_monte_carlo_cost_matches_primal():
     assert abs(J.mean() - primal) < 3 * se + disc_err
 
 
+def _moments(g, rho):
+    """Mass, first moment (2,) and second moment (2, 2) of a node density."""
+    X = g.points().reshape(2, -1)
+    w = rho.ravel() * g.cell_volume
+    return w.sum(), X @ w, (X * w) @ X.T
+
+
 def test_kde_agrees_with_adjoint_mass_and_shape():
+    """KDE and adjoint against the closed-form moments of the occupation measure.
+
+    For ``x' = A_cl x`` and supply ``N(mu, S0)`` of rate Phi, the discounted occupation
+    measure has mass ``Phi / kappa``, first moment ``m1 = Phi (kappa I - A_cl)^-1 mu`` and
+    second moment ``S`` with ``kappa S - A_cl S - S A_cl^T = Phi (S0 + mu mu^T)``. The
+    upwind chain has the exact mean drift, so its m1 is exact (up to the grid edge), and its
+    S carries the numerical diffusion ``|f| dx``: O(dx). The KDE adds the kernel variance
+    ``h^2 / 5`` per axis to S; the rest is sampling error.
+    """
     g = Grid([-3, -3], [3, 3], (61, 61))
-    pol = GridPolicy(g, -(np.array([1.0, 1.5])[:, None, None] * g.points()).sum(axis=0)[None])
+    K = np.array([1.0, 1.5])
+    pol = GridPolicy(g, -(K[:, None, None] * g.points()).sum(axis=0)[None])
     sup = Gaussian([0.8, -0.5], np.diag([0.15, 0.1]))
-    r = density_kde(g, DYN, pol, sup, KAPPA, n_trajectories=2000, t_s=0.05, rng=0)
+    Acl = np.array([[0.0, 1.0], [-1.0, -0.3]]) - np.array([[0.0], [1.0]]) @ K[None]
+    m0 = sup.total / KAPPA
+    m1 = sup.total * np.linalg.solve(KAPPA * np.eye(2) - Acl, sup.mean)
+    S = solve_continuous_lyapunov(Acl - KAPPA / 2 * np.eye(2),
+                                  -sup.total * (sup.cov + np.outer(sup.mean, sup.mean)))
+    a = density_adjoint(g, DYN, pol, sup, KAPPA)
+    a0, a1, a2 = _moments(g, a.density)
+    assert a0 == pytest.approx(m0, rel=1e-7)  # the supply tail outside the box: 3e-9
+    np.testing.assert_allclose(a1, m1, atol=1e-6 * m0)
+    # numerical diffusion: kappa dS = D with D_kk = sum_I rho_I |f_k| dx_k dV (O(dx))
+    X = g.points()
+    f = Acl @ X.reshape(2, -1)
+    D = np.diag([np.sum(a.density.ravel() * np.abs(f[k]) * g.spacing[k]) * g.cell_volume
+                 for k in range(2)])
+    S_chain = solve_continuous_lyapunov(Acl - KAPPA / 2 * np.eye(2),
+                                        -sup.total * (sup.cov + np.outer(sup.mean, sup.mean))
+                                        - D)
+    np.testing.assert_allclose(a2, S_chain, rtol=2e-2, atol=2e-3 * np.abs(S).max())
+    assert np.abs(a2 - S).max() > 5 * np.abs(a2 - S_chain).max()  # the O(dx) term is real
+
+    # KDE, against the moments of its own initial states (common random numbers, so no
+    # sampling error) over its horizon T; what is left is the kernel, the RK4 steps and the
+    # time quadrature, all far below the tolerance stated here (1e-3 of the spread)
+    N, t_s = 2000, 0.025
+    x0 = sup.sample(N, np.random.default_rng(0))
+    r = density_kde(g, DYN, pol, sup, KAPPA, x0=x0, t_s=t_s)
     assert r.total_mass == pytest.approx(sup.total / KAPPA, rel=0.01)
-    assert r.captured_fraction == pytest.approx(1 - np.exp(-KAPPA * r.info["n_steps"] * 0.05),
-                                                abs=2e-3)
+    assert r.mass_check is not None and r.mass_check.passed
+    T = r.info["n_steps"] * t_s
+    assert r.captured_fraction == pytest.approx(1 - np.exp(-KAPPA * T), abs=2e-3)
+    G = Acl - KAPPA / 2 * np.eye(2)
+    P = sup.total * (x0 @ x0.T) / N
+    eGT = expm(G * T)
+    m0_T = sup.total * (1 - np.exp(-KAPPA * T)) / KAPPA
+    B = np.linalg.solve(KAPPA * np.eye(2) - Acl,
+                        np.eye(2) - expm(-(KAPPA * np.eye(2) - Acl) * T))
+    m1_T = sup.total * B @ x0.mean(axis=1)
+    S_T = solve_continuous_lyapunov(G, eGT @ P @ eGT.T - P)
+    k0, k1, k2 = _moments(g, r.density)
+    h = r.info["bandwidth"]
+    scale = np.abs(S_T).max() / m0_T
+    assert k0 == pytest.approx(m0_T, rel=1e-3)
+    np.testing.assert_allclose(k1 / k0, m1_T / m0_T, atol=1e-3 * np.sqrt(scale))
+    np.testing.assert_allclose(k2 / k0 - np.diag(h**2 / 5), S_T / m0_T, atol=1e-3 * scale)
     # a black-box simulator gives the same estimate as the model
-    f = closed_loop(DYN, pol)
-    r2 = density_kde(g, None, None, sup, KAPPA, n_trajectories=2000, t_s=0.05, rng=0,
-                     step=lambda x, dt: rollout(f, x, t_s=dt, n_steps=1).final)
+    fcl = closed_loop(DYN, pol)
+    r2 = density_kde(g, None, None, sup, KAPPA, x0=x0, t_s=t_s,
+                     step=lambda x, dt: rollout(fcl, x, t_s=dt, n_steps=1).final)
     np.testing.assert_allclose(r2.density, r.density, rtol=1e-9, atol=1e-12)
     with pytest.raises(TypeError):
         stationary_density(g, DYN, pol, sup, KAPPA, method="kde", bogus=1)

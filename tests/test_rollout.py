@@ -81,3 +81,46 @@ def test_horizon_steps_and_validation():
         rollout(f_lin, np.zeros((2, 1)), t_s=0.1, n_steps=3, method="rk45")
     with pytest.raises(RolloutError, match="trajectory 0"):
         rollout(f_lin, np.array([[np.nan], [0.0]]), t_s=0.1, n_steps=3)
+
+
+def test_rollout_wraps_periodic_states():
+    g = Grid([0.0, -1.0], [2 * np.pi, 1.0], (16, 5), periodic=[True, False])
+
+    def f(x):
+        return np.stack([np.full_like(x[0], 1.3), np.zeros_like(x[0])])
+
+    x0 = np.array([[6.0, -0.5, 20.0], [0.1, 0.2, -0.3]])
+    r = rollout(f, x0, t_s=0.1, n_steps=50, wrap=g.wrap)
+    assert np.all((r.states[:, 0] >= 0) & (r.states[:, 0] < 2 * np.pi))
+    exact = np.mod(x0[0][None] + 1.3 * r.times[:, None], 2 * np.pi)
+    d = np.abs(r.states[:, 0] - exact)
+    np.testing.assert_allclose(np.minimum(d, 2 * np.pi - d), 0.0, atol=1e-9)
+    np.testing.assert_array_equal(r.states[:, 1], np.broadcast_to(x0[1], (51, 3)))
+    with pytest.raises(ValueError, match="wrap"):
+        rollout(f, x0, t_s=0.1, n_steps=2, wrap=lambda x: x[:1])
+
+
+def test_danger_is_checked_at_every_substep_against_the_closed_form():
+    """A rotation x' = W x (circles of radius r) and a thin slab 0.99 < x1 < 1.01.
+
+    Radius 1.005 grazes into the slab for |angle| < acos(0.99 / 1.005) = 0.172 rad: 0.34 s,
+    between two recorded samples 0.5 s apart; radius 0.985 passes by. Closed form: from
+    angle phi0 the circle enters the slab at t* = (2 pi - phi0) - acos(0.99 / r)."""
+    W = np.array([[0.0, -1.0], [1.0, 0.0]])
+    r_in, r_out, phi0 = 1.005, 0.985, 1.0
+    x0 = np.array([[r_in * np.cos(phi0), r_out * np.cos(phi0)],
+                   [r_in * np.sin(phi0), r_out * np.sin(phi0)]])
+
+    def slab(x):
+        return (x[0] > 0.99) & (x[0] < 1.01)
+
+    h = 0.01
+    ro = rollout(lambda x: W @ x, x0, t_s=0.5, n_steps=16, substeps=50, danger=slab)
+    assert ro.entered_danger.tolist() == [True, False] and ro.n_danger == 1
+    t_star = (2 * np.pi - phi0) - np.arccos(0.99 / r_in)
+    assert t_star <= ro.first_danger_time[0] <= t_star + h + 1e-9
+    assert ro.first_danger_time[1] == np.inf
+    assert not slab(ro.states.transpose(1, 0, 2).reshape(2, -1)).any()  # samples miss it
+    assert rollout(lambda x: W @ x, x0, t_s=0.5, n_steps=3).entered_danger is None
+    with pytest.raises(ValueError, match="danger"):
+        rollout(lambda x: W @ x, x0, t_s=0.5, n_steps=3, danger=lambda x: np.zeros(3, bool))

@@ -86,3 +86,25 @@ def test_thin_truncated_gaussian_keeps_its_mass_on_a_coarse_grid():
     x = g.points()
     far = np.abs(x[2]) > 2 * g.spacing[2]
     assert np.all(phi[far] == 0)
+
+
+def test_on_grid_uses_the_periodic_node_set():
+    # heading axis [0, 2 pi) with 16 nodes: the last node is 2 pi - dx, not 2 pi
+    g = Grid([0.0, -1.0], [2 * np.pi, 1.0], (16, 21), periodic=[True, False])
+    s = TruncatedGaussian([0.0, 0.0], np.diag([0.2, 0.05]), [-3, -1], [3, 1])
+    phi = s.on_grid(g)
+    assert phi.sum() * g.cell_volume == pytest.approx(s.total, rel=1e-6)  # nothing lost
+    marg = phi.sum(axis=1)
+    # centred on the seam: node 1 and node n-1 mirror each other, node 0 is the peak
+    assert marg[1] == pytest.approx(marg[-1], rel=1e-5)
+    assert marg[2] == pytest.approx(marg[-2], rel=1e-5)
+    assert marg[0] == marg.max()
+    # the pdf-at-nodes path of a full-covariance Gaussian sees the same nodes
+    full = TruncatedGaussian([np.pi, 0.0], [[0.2, 0.01], [0.01, 0.05]], [0, -1], [7, 1])
+    np.testing.assert_allclose(full.on_grid(g), full.pdf(g.points()))
+    assert g.points()[0].max() == pytest.approx(2 * np.pi - g.spacing[0])
+    # samples wrap, and the cell past the last node reaches node 0
+    ss = SampleSupply(np.array([[2 * np.pi - 0.5 * g.spacing[0], 8.0], [0.0, 0.0]]), total=2.0)
+    out = ss.on_grid(g)
+    assert out.sum() * g.cell_volume == pytest.approx(2.0)
+    assert out[0, 10] == pytest.approx(out[-1, 10]) and out[0, 10] > 0

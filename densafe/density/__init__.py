@@ -1,11 +1,18 @@
 """The dual: stationary densities of a closed loop (batch rollouts, KDE, characteristics,
 and the discrete adjoint of the HJB operator)."""
 
-from densafe.density.kde import default_bandwidth, epanechnikov, kde_at, kde_on_grid
-from densafe.density.result import DensityResult
+from densafe.density.kde import (
+    default_bandwidth,
+    epanechnikov,
+    kde_at,
+    kde_on_grid,
+    kde_scatter,
+)
+from densafe.density.result import DensityError, DensityResult, MassCheck
 from densafe.density.rollout import Rollout, RolloutError, closed_loop, horizon_steps, rollout
 from densafe.density.stationary import (
     METHODS,
+    check_sampling_interval,
     density_adjoint,
     density_characteristics,
     density_kde,
@@ -14,10 +21,13 @@ from densafe.density.stationary import (
 )
 
 __all__ = [
+    "DensityError",
     "DensityResult",
+    "MassCheck",
     "METHODS",
     "Rollout",
     "RolloutError",
+    "check_sampling_interval",
     "closed_loop",
     "default_bandwidth",
     "density_adjoint",
@@ -27,6 +37,7 @@ __all__ = [
     "horizon_steps",
     "kde_at",
     "kde_on_grid",
+    "kde_scatter",
     "kde_sample_weights",
     "rollout",
     "stationary_density",

@@ -20,6 +20,8 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from densafe.density.result import DensityError
+
 __all__ = ["characteristics", "fd_divergence"]
 
 Array = NDArray[np.float64]
@@ -56,6 +58,7 @@ def characteristics(
     t_max: float,
     dt: float,
     divergence: Callable[[Array], Array] | None = None,
+    wrap: Callable[[Array], Array] | None = None,
 ) -> tuple[Array, dict[str, float]]:
     """``rho_s`` at ``points`` (shape ``(n, Q)``) by backward RK4 over ``[0, t_max]``.
 
@@ -71,6 +74,9 @@ def characteristics(
         Horizon and step; ``ceil(t_max / dt)`` steps of size ``t_max / steps``.
     divergence : callable, optional
         ``div f``, ``(n, Q) -> (Q,)``; central finite differences when None.
+    wrap : callable, optional
+        State map applied to ``y`` after every step (e.g. :meth:`densafe.Grid.wrap` on a
+        grid with periodic axes).
 
     Returns
     -------
@@ -101,9 +107,11 @@ def characteristics(
         y = y + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
         lam = lam + (h / 6.0) * (b1 + 2.0 * (b2 + b3) + b4)
         I = I + (h / 6.0) * (c1 + 2.0 * (c2 + c3) + c4)
+        if wrap is not None:
+            y = np.asarray(wrap(y), dtype=float)
         if not np.all(np.isfinite(y)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(y), axis=0))[0])
-            raise ValueError(
+            raise DensityError(
                 f"characteristics: the backward flow from query point {bad} "
                 f"({points[:, bad]}) became non-finite; lower `t_max`"
             )

@@ -2,9 +2,23 @@
 
 The kernel ``K_h(s) = prod_k 3 / (4 h_k) (1 - (s_k / h_k)^2)`` on ``|s_k| <= h_k`` has
 compact support, so a sample touches only the nodes within ``h_k`` of it on every axis,
-about ``prod_k (2 h_k / dx_k + 1)`` of them. :func:`kde_on_grid` scatters each sample onto
-exactly those nodes and evaluates the kernel exactly there: the cost is
-O(samples x support), never O(samples x grid).
+about ``prod_k (2 h_k / dx_k + 1)`` of them. :func:`kde_scatter` deposits each sample onto
+exactly those nodes: the cost is O(samples x support), never O(samples x grid).
+
+**Mass to rounding.** The node sum of a kernel, ``sum_I K_h(x_I - x_s) dV``, is a Riemann
+sum that depends on where ``x_s`` falls between nodes (about +-5% at ``h = 1.5 dx``). By
+default (``normalize=True``) each sample's 1-D kernel weights on axis ``k`` are divided by
+their node sum over the whole (unbounded) lattice, ``dx_k sum_i K(lo_k + i dx_k - x_k)``:
+the kernel stays exactly Epanechnikov up to that one factor per axis, and every sample puts
+exactly its mass on the lattice. On a bounded axis the nodes past the edge do not exist:
+a sample deposits only the part of its kernel on the grid, and the rest is *outflow*
+(returned by :func:`kde_scatter`). Since the factor depends only on the sample's offset
+from the lattice, it is the same for every sample sitting on a node, so the kernel matrix
+between nodes stays symmetric (the primal penalty of Algorithm 1 is still its adjoint).
+
+**Periodic axes** wrap: the support's node indices are taken modulo the axis length and
+distances the short way round, so a sample near the seam deposits on both sides of it and
+no mass is lost there. A periodic axis needs ``h_k < period_k / 2``.
 
 References
 ----------
@@ -21,7 +35,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
 
-__all__ = ["epanechnikov", "kde_on_grid", "kde_at", "default_bandwidth", "check_bandwidth"]
+__all__ = [
+    "epanechnikov",
+    "kde_on_grid",
+    "kde_scatter",
+    "kde_at",
+    "default_bandwidth",
+    "check_bandwidth",
+]
 
 Array = NDArray[np.float64]
 
@@ -56,7 +77,8 @@ def check_bandwidth(bandwidth: ArrayLike, ndim: int, grid: Grid | None = None) -
     """Validate a bandwidth (scalar or ``(n,)``) and return it as a ``(n,)`` float array.
 
     Raises a ValueError naming ``bandwidth`` if any entry is not positive and finite, and,
-    when ``grid`` is given, naming the axis where it is smaller than the grid spacing.
+    when ``grid`` is given, naming the axis where it is smaller than the grid spacing or, on
+    a periodic axis, not below half the period.
     """
     h = np.asarray(bandwidth, dtype=float)
     if h.ndim == 0:
@@ -72,6 +94,13 @@ def check_bandwidth(bandwidth: ArrayLike, ndim: int, grid: Grid | None = None) -
             raise ValueError(
                 f"`bandwidth` on axis {k} is {h[k]:.4g}, smaller than the grid spacing "
                 f"{grid.spacing[k]:.4g}: the kernel would fall between nodes"
+            )
+        wide = h >= 0.5 * grid.period
+        if np.any(wide):
+            k = int(np.argmax(wide))
+            raise ValueError(
+                f"`bandwidth` on periodic axis {k} is {h[k]:.4g}, not below half the period "
+                f"{0.5 * grid.period[k]:.4g}: the kernel would overlap itself across the seam"
             )
     return h
 
@@ -107,6 +136,7 @@ def default_bandwidth(grid: Grid, samples: ArrayLike, weights: ArrayLike | None 
     effective samples if they were spread evenly over the box of half-widths ``sd``. With the
     many samples of a rollout the floor wins; Scott's global Gaussian rule is not used
     because trajectory data are far from Gaussian (it oversmooths the spiral of Fig. 3).
+    On a periodic axis the result is capped just below half the period.
 
     Parameters
     ----------
@@ -127,7 +157,61 @@ def default_bandwidth(grid: Grid, samples: ArrayLike, weights: ArrayLike | None 
     sd = np.sqrt(np.maximum(((s - mean[:, None]) ** 2) @ wn, 0.0))
     n_eff = 1.0 / np.sum(wn**2)
     sparse = sd * (MIN_EFFECTIVE / n_eff) ** (1.0 / grid.ndim)
-    return np.asarray(np.maximum(floor, sparse), dtype=float)
+    h = np.maximum(floor, sparse)
+    cap = np.maximum(0.45 * grid.period, grid.spacing)  # inf on bounded axes
+    return np.asarray(np.minimum(h, cap), dtype=float)
+
+
+def kde_scatter(
+    grid: Grid,
+    samples: ArrayLike,
+    weights: ArrayLike | None,
+    bandwidth: ArrayLike,
+    *,
+    out: Array | None = None,
+    normalize: bool = True,
+) -> float:
+    """Add the weighted KDE of ``samples`` to the node field ``out``; return the outflow.
+
+    ``out_I += sum_s w_s K_h(x_I - x_s)`` (eq. 22), each sample's kernel normalized on the
+    lattice when ``normalize`` (module docstring), wrapped on periodic axes.
+
+    Parameters
+    ----------
+    grid : Grid
+    samples : array_like, shape (n, S)
+        Sample states (periodic coordinates need not be wrapped).
+    weights : array_like, shape (S,) or None
+        Sample masses (eq. 21); ones when None.
+    bandwidth : float or array_like, shape (n,)
+        ``h``, at least the grid spacing on every axis, below half the period on periodic
+        axes.
+    out : ndarray, shape ``grid.shape``, float64, C-contiguous, optional
+        Accumulator, updated in place; a fresh zero field when None (then the call only
+        measures the outflow).
+    normalize : bool
+        Normalize each sample's kernel on the lattice (exact mass); False gives the plain
+        kernel at the nodes.
+
+    Returns
+    -------
+    float
+        The outflow: the mass of the kernels that falls past the edge of a bounded axis
+        (whole samples outside the box included). With ``normalize``,
+        ``sum(added) * grid.cell_volume + outflow == sum(weights)`` to rounding.
+    """
+    h = check_bandwidth(bandwidth, grid.ndim, grid)
+    s, w = _check_samples(samples, weights, grid.ndim)
+    if out is None:
+        out = np.zeros(grid.shape)
+    if out.shape != grid.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise ValueError(f"`out` must be a C-contiguous float64 array of shape {grid.shape}")
+    if s.shape[1] == 0:
+        return 0.0
+    lo, dx, shape, strides, periodic = grid.kernel_constants()
+    return float(
+        _scatter(s, w, lo, dx, shape, strides, periodic, h, bool(normalize), out.reshape(-1))
+    )
 
 
 def kde_on_grid(
@@ -135,6 +219,8 @@ def kde_on_grid(
     samples: ArrayLike,
     weights: ArrayLike | None,
     bandwidth: ArrayLike,
+    *,
+    normalize: bool = True,
 ) -> Array:
     """Weighted KDE at every grid node: ``rho_I = sum_s w_s K_h(x_I - x_s)`` (eq. 22).
 
@@ -147,107 +233,162 @@ def kde_on_grid(
         Sample masses (eq. 21); ones when None.
     bandwidth : float or array_like, shape (n,)
         ``h``, at least the grid spacing on every axis.
+    normalize : bool
+        Normalize each sample's kernel on the lattice, so that
+        ``sum(rho) * cell_volume`` is the weight on the grid to rounding (module docstring).
 
     Returns
     -------
     ndarray, shape ``grid.shape``
-        The kernel is evaluated exactly at the nodes; samples near or beyond the edge lose
-        the part of their kernel outside the box.
+        Samples near or beyond a bounded edge lose the part of their kernel outside the box
+        (see :func:`kde_scatter` for that outflow); periodic axes wrap.
     """
-    h = check_bandwidth(bandwidth, grid.ndim, grid)
-    s, w = _check_samples(samples, weights, grid.ndim)
-    nthreads = numba.get_num_threads()
-    acc = np.zeros((nthreads, grid.size))
-    if s.shape[1]:
-        _scatter(
-            s, w, np.asarray(grid.lo), np.asarray(grid.spacing),
-            np.asarray(grid.shape, dtype=np.int64), np.asarray(grid.strides, dtype=np.int64),
-            h, acc,
-        )
-    return acc.sum(axis=0).reshape(grid.shape)
+    rho = np.zeros(grid.shape)
+    kde_scatter(grid, samples, weights, bandwidth, out=rho, normalize=normalize)
+    return rho
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def _scatter(samples, weights, lo, dx, shape, strides, h, acc):  # type: ignore[no-untyped-def]
-    # Thread t owns the accumulator acc[t] and the t-th contiguous block of samples: no races.
+@numba.njit(cache=True)
+def _axis_weights(xk, lo, dx, hk, nk, per, normalize, wrow, irow):  # type: ignore[no-untyped-def]
+    """1-D kernel weights of one sample on one axis into ``wrow``/``irow``.
+
+    Returns ``(count, inside)``: the number of grid nodes written and the fraction of the
+    (normalized) kernel mass on them. On a periodic axis ``xk`` is wrapped first.
+    """
+    if per:
+        L = nk * dx
+        y = xk - lo
+        y = y - L * np.floor(y / L)
+        if y >= L:
+            y = 0.0
+        xk = lo + y
+    a = int(np.ceil((xk - hk - lo) / dx))
+    b = int(np.floor((xk + hk - lo) / dx))
+    if not per and (b < 0 or a > nk - 1):
+        return 0, 0.0
+    norm = 0.75 / hk  # eq. (23): 3 / (4 h_k)
+    z = 0.0
+    inside = 0.0
+    c = 0
+    for i in range(a, b + 1):
+        d = (lo + i * dx - xk) / hk
+        v = 1.0 - d * d
+        kv = norm * v if v > 0.0 else 0.0
+        z += kv
+        if per:
+            ii = i % nk
+        elif 0 <= i < nk:
+            ii = i
+        else:
+            continue
+        wrow[c] = kv
+        irow[c] = ii
+        inside += kv
+        c += 1
+    if normalize and z > 0.0:
+        scale = 1.0 / (z * dx)  # sum over the whole lattice of wrow * dx is then 1
+        for j in range(c):
+            wrow[j] *= scale
+        return c, inside * scale * dx
+    return c, inside * dx
+
+
+@numba.njit(cache=True)
+def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, out):  # type: ignore[no-untyped-def]
+    # serial on purpose (the machine is shared; threads that wait for busy cores lose)
     n = samples.shape[0]
     S = samples.shape[1]
-    nthreads = acc.shape[0]
     L = 1
     for k in range(n):
         Lk = int(2.0 * h[k] / dx[k]) + 3
         if Lk > L:
             L = Lk
-    inv_dx = 1.0 / dx
-    inv_h = 1.0 / h
-    norm = 0.75 * inv_h  # eq. (23): 3 / (4 h_k)
-    chunk = (S + nthreads - 1) // nthreads
+    wbuf = np.zeros((n, L))
+    ibuf = np.zeros((n, L), np.int64)
+    cnt = np.zeros(n, np.int64)
     n_out = max(n - 2, 0)  # axes walked by the odometer; the last two are nested loops
-    for t in numba.prange(nthreads):
-        out = acc[t]
-        wbuf = np.zeros((max(n, 2), L))
-        start = np.zeros(max(n, 2), np.int64)
-        cnt = np.ones(max(n, 2), np.int64)
-        idx = np.zeros(n_out + 1, np.int64)
-        pw = np.empty(n_out + 1)
-        poff = np.empty(n_out + 1, np.int64)
-        for s in range(t * chunk, min(S, (t + 1) * chunk)):
-            w = weights[s]
-            if w == 0.0:
-                continue
-            empty = False
-            for k in range(n):
-                xk = samples[k, s]
-                a = int(np.ceil((xk - h[k] - lo[k]) * inv_dx[k]))
-                b = int(np.floor((xk + h[k] - lo[k]) * inv_dx[k]))
-                if a < 0:
-                    a = 0
-                if b > shape[k] - 1:
-                    b = shape[k] - 1
-                if a > b:
-                    empty = True
+    idx = np.zeros(n_out + 1, np.int64)
+    pw = np.empty(n_out + 1)
+    poff = np.empty(n_out + 1, np.int64)
+    outflow = 0.0
+    for s in range(S):
+        w = weights[s]
+        if w == 0.0:
+            continue
+        frac = 1.0
+        for k in range(n):
+            c, fk = _axis_weights(samples[k, s], lo[k], dx[k], h[k], shape[k], periodic[k],
+                                  normalize, wbuf[k], ibuf[k])
+            cnt[k] = c
+            frac *= fk
+            if c == 0:
+                frac = 0.0
+                break
+        outflow += w * (1.0 - frac)
+        if frac == 0.0:
+            continue
+        if n == 1:
+            for c in range(cnt[0]):
+                out[ibuf[0, c]] += w * wbuf[0, c]
+            continue
+        ka = n - 2
+        kb = n - 1
+        sa = strides[ka]
+        pw[0] = w
+        poff[0] = 0
+        for k in range(n_out):
+            idx[k] = 0
+            pw[k + 1] = pw[k] * wbuf[k, 0]
+            poff[k + 1] = poff[k] + ibuf[k, 0] * strides[k]
+        while True:
+            p = pw[n_out]
+            o = poff[n_out]
+            for c1 in range(cnt[ka]):
+                p1 = p * wbuf[ka, c1]
+                o1 = o + ibuf[ka, c1] * sa
+                for c2 in range(cnt[kb]):
+                    out[o1 + ibuf[kb, c2]] += p1 * wbuf[kb, c2]
+            k = n_out - 1
+            while k >= 0:
+                idx[k] += 1
+                if idx[k] < cnt[k]:
                     break
-                for c in range(b - a + 1):
-                    d = (lo[k] + (a + c) * dx[k] - xk) * inv_h[k]
-                    v = 1.0 - d * d
-                    wbuf[k, c] = norm[k] * v if v > 0.0 else 0.0
-                start[k] = a
-                cnt[k] = b - a + 1
-            if empty:
-                continue
-            if n == 1:
-                for c in range(cnt[0]):
-                    out[start[0] + c] += w * wbuf[0, c]
-                continue
-            ka = n - 2
-            kb = n - 1
-            sa = strides[ka]
-            pw[0] = w
-            poff[0] = 0
-            for k in range(n_out):
                 idx[k] = 0
-                pw[k + 1] = pw[k] * wbuf[k, 0]
-                poff[k + 1] = poff[k] + start[k] * strides[k]
-            while True:
-                p = pw[n_out]
-                o = poff[n_out] + start[ka] * sa + start[kb]
-                for c1 in range(cnt[ka]):
-                    p1 = p * wbuf[ka, c1]
-                    o1 = o + c1 * sa
-                    for c2 in range(cnt[kb]):
-                        out[o1 + c2] += p1 * wbuf[kb, c2]
-                k = n_out - 1
-                while k >= 0:
-                    idx[k] += 1
-                    if idx[k] < cnt[k]:
-                        break
-                    idx[k] = 0
-                    k -= 1
-                if k < 0:
-                    break
-                for j in range(k, n_out):
-                    pw[j + 1] = pw[j] * wbuf[j, idx[j]]
-                    poff[j + 1] = poff[j] + (start[j] + idx[j]) * strides[j]
+                k -= 1
+            if k < 0:
+                break
+            for j in range(k, n_out):
+                pw[j + 1] = pw[j] * wbuf[j, idx[j]]
+                poff[j + 1] = poff[j] + ibuf[j, idx[j]] * strides[j]
+    return outflow
+
+
+@numba.njit(cache=True)
+def _lattice_factors(samples, lo, dx, shape, periodic, h, out):  # type: ignore[no-untyped-def]
+    # per-sample normalization of kde_scatter: prod_k 1 / (dx_k sum_i K(x_i - x_k))
+    n = samples.shape[0]
+    L = 1
+    for k in range(n):
+        Lk = int(2.0 * h[k] / dx[k]) + 3
+        if Lk > L:
+            L = Lk
+    wrow = np.zeros(L)
+    irow = np.zeros(L, np.int64)
+    for s in range(samples.shape[1]):
+        f = 1.0
+        for k in range(n):
+            # the lattice sum is translation invariant: on a bounded axis evaluate it on a
+            # long enough stretch of the same lattice, so that the edge cuts nothing
+            xk = samples[k, s]
+            if periodic[k]:
+                c, fk = _axis_weights(xk, lo[k], dx[k], h[k], shape[k], True, False, wrow, irow)
+            else:
+                base = np.floor((xk - lo[k] - h[k]) / dx[k]) - 2.0
+                lo0 = lo[k] + base * dx[k]
+                c, fk = _axis_weights(xk, lo0, dx[k], h[k], 1 << 62, False, False, wrow, irow)
+            if fk > 0.0:
+                f /= fk
+        out[s] = f
 
 
 def kde_at(
@@ -255,11 +396,13 @@ def kde_at(
     samples: ArrayLike,
     weights: ArrayLike | None,
     bandwidth: ArrayLike,
+    *,
+    grid: Grid | None = None,
 ) -> Array:
     """Weighted KDE at arbitrary query points, ``sum_s w_s K_h(x - x_s)`` (eq. 22).
 
-    Samples are hashed into cells of side ``h`` and sorted by cell; a query visits only the
-    ``3^n`` cells around its own, so the cost is O((points + samples) log samples +
+    Samples are hashed into cells at least ``h`` wide and sorted by cell; a query visits only
+    the ``3^n`` cells around its own, so the cost is O((points + samples) log samples +
     points x samples-per-neighbourhood), not O(points x samples).
 
     Parameters
@@ -269,6 +412,11 @@ def kde_at(
     samples : array_like, shape (n, S)
     weights : array_like, shape (S,) or None
     bandwidth : float or array_like, shape (n,)
+    grid : Grid, optional
+        Evaluate the estimate :func:`kde_on_grid` builds on this grid, anywhere: periodic
+        axes wrap (distances the short way round) and each sample's kernel carries the
+        lattice normalization of :func:`kde_scatter`, so at the nodes the two agree. When
+        None: the plain kernel on R^n.
 
     Returns
     -------
@@ -278,16 +426,41 @@ def kde_at(
     if pts.ndim == 0:
         raise ValueError("`points` must have shape (n, ...)")
     n = pts.shape[0]
-    h = check_bandwidth(bandwidth, n)
+    if grid is not None and grid.ndim != n:
+        raise ValueError(f"`points` has {n} states but `grid` has {grid.ndim} axes")
+    h = check_bandwidth(bandwidth, n, grid)
     s, w = _check_samples(samples, weights, n)
     batch = pts.shape[1:]
     q = np.ascontiguousarray(pts.reshape(n, -1))
     out = np.zeros(q.shape[1])
     if s.shape[1] == 0 or q.shape[1] == 0:
         return out.reshape(batch)
-    smin = s.min(axis=1)
-    cells = np.floor((s - smin[:, None]) / h[:, None]).astype(np.int64)
+    per = np.zeros(n, dtype=np.bool_)
+    period = np.full(n, np.inf)
+    if grid is not None:
+        lo_g, dx_g, shape_g, _, per = grid.kernel_constants()
+        zf = np.empty(s.shape[1])
+        _lattice_factors(s, lo_g, dx_g, shape_g, per, h, zf)
+        w = w * zf
+        period = np.asarray(grid.period, dtype=float)
+        if grid.any_periodic:
+            s = np.ascontiguousarray(grid.wrap(s))
+            q = np.ascontiguousarray(grid.wrap(q))
+    # cells: on a bounded axis width h from the smallest sample; on a periodic one the
+    # period cut into floor(period / h) equal cells (each at least h wide)
+    origin = s.min(axis=1)
+    width = h.copy()
+    for k in range(n):
+        if per[k]:
+            origin[k] = float(grid.lo[k]) if grid is not None else 0.0
+            m = max(1, int(np.floor(period[k] / h[k])))
+            width[k] = period[k] / m
+    cells = np.floor((s - origin[:, None]) / width[:, None]).astype(np.int64)
     ncell = cells.max(axis=1) + 1
+    for k in range(n):
+        if per[k]:
+            ncell[k] = max(1, int(np.floor(period[k] / h[k])))
+            cells[k] = np.minimum(cells[k], ncell[k] - 1)
     if np.prod(ncell.astype(float)) > 2.0**62:
         raise ValueError("`bandwidth` is too small for the spread of `samples` (cell overflow)")
     cstride = np.ones(n, dtype=np.int64)
@@ -297,44 +470,73 @@ def kde_at(
     order = np.argsort(keys, kind="stable")
     _kde_query(
         q, np.ascontiguousarray(s[:, order]), np.ascontiguousarray(w[order]),
-        np.ascontiguousarray(keys[order]), smin, h, ncell, cstride, out,
+        np.ascontiguousarray(keys[order]), origin, width, h, ncell, cstride, per, period, out,
     )
     return out.reshape(batch)
 
 
-@numba.njit(cache=True, parallel=True)
-def _kde_query(q, s, w, keys, smin, h, ncell, cstride, out):  # type: ignore[no-untyped-def]
+@numba.njit(cache=True)
+def _kde_query(q, s, w, keys, origin, width, h, ncell, cstride, per, period, out):  # type: ignore[no-untyped-def]
     n = q.shape[0]
     nq = q.shape[1]
-    nnb = 3**n
-    for j in numba.prange(nq):
-        cell = np.empty(n, np.int64)
+    nb_cells = np.zeros((n, 3), np.int64)
+    nb_cnt = np.zeros(n, np.int64)
+    pos = np.zeros(n, np.int64)
+    for j in range(nq):
+        empty = False
         for k in range(n):
-            cell[k] = int(np.floor((q[k, j] - smin[k]) / h[k]))
+            ck = int(np.floor((q[k, j] - origin[k]) / width[k]))
+            m = 0
+            if per[k]:
+                ck = min(max(ck, 0), ncell[k] - 1)
+                if ncell[k] <= 3:
+                    for c in range(ncell[k]):
+                        nb_cells[k, m] = c
+                        m += 1
+                else:
+                    for o in range(-1, 2):
+                        nb_cells[k, m] = (ck + o) % ncell[k]
+                        m += 1
+            else:
+                for o in range(-1, 2):
+                    c = ck + o
+                    if 0 <= c < ncell[k]:
+                        nb_cells[k, m] = c
+                        m += 1
+            nb_cnt[k] = m
+            pos[k] = 0
+            if m == 0:
+                empty = True
+        if empty:
+            out[j] = 0.0
+            continue
         total = 0.0
-        for nb in range(nnb):
-            r = nb
+        while True:
             key = 0
-            ok = True
             for k in range(n):
-                c = cell[k] + (r % 3) - 1
-                r //= 3
-                if c < 0 or c >= ncell[k]:
-                    ok = False
-                    break
-                key += c * cstride[k]
-            if not ok:
-                continue
+                key += nb_cells[k, pos[k]] * cstride[k]
             a = np.searchsorted(keys, key, side="left")
             b = np.searchsorted(keys, key, side="right")
             for i in range(a, b):
                 kv = w[i]
                 for k in range(n):
-                    d = (q[k, j] - s[k, i]) / h[k]
+                    d = q[k, j] - s[k, i]
+                    if per[k]:
+                        d -= period[k] * np.round(d / period[k])  # the short way round
+                    d /= h[k]
                     v = 1.0 - d * d
                     if v <= 0.0:
                         kv = 0.0
                         break
                     kv *= 0.75 / h[k] * v  # eq. (23)
                 total += kv
+            k = n - 1
+            while k >= 0:
+                pos[k] += 1
+                if pos[k] < nb_cnt[k]:
+                    break
+                pos[k] = 0
+                k -= 1
+            if k < 0:
+                break
         out[j] = total

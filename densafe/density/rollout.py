@@ -18,6 +18,8 @@ __all__ = ["Rollout", "RolloutError", "rollout", "closed_loop", "horizon_steps"]
 Array = NDArray[np.float64]
 ClosedLoop = Callable[[Array], Array]
 StepFunction = Callable[[Array, float], Array]
+StateMap = Callable[[Array], Array]
+DangerTest = Callable[[Array], NDArray[np.bool_]]
 
 
 class RolloutError(ValueError):
@@ -56,12 +58,25 @@ class Rollout:
         Sampling interval of the simulation (one step of :func:`rollout`).
     record_every : int
         Steps between recorded states.
+    entered_danger : ndarray of bool, shape (N,), or None
+        Whether trajectory ``i`` was in the danger set at some simulated state (every
+        integrator substep, recorded or not, and the initial state); None when
+        :func:`rollout` got no ``danger`` test.
+    first_danger_time : ndarray, shape (N,), or None
+        Time of the first simulated state in the danger set, ``inf`` where never.
     """
 
     times: Array
     states: Array
     t_s: float
     record_every: int = 1
+    entered_danger: NDArray[np.bool_] | None = None
+    first_danger_time: Array | None = None
+
+    @property
+    def n_danger(self) -> int | None:
+        """Number of trajectories that entered the danger set (None without a test)."""
+        return None if self.entered_danger is None else int(self.entered_danger.sum())
 
     @property
     def n_trajectories(self) -> int:
@@ -135,6 +150,8 @@ def rollout(
     step: StepFunction | None = None,
     record_every: int = 1,
     index_offset: int = 0,
+    wrap: StateMap | None = None,
+    danger: DangerTest | None = None,
 ) -> Rollout:
     """Simulate ``N`` trajectories together and record them every ``record_every * t_s``.
 
@@ -160,12 +177,21 @@ def rollout(
         Keep every k-th state (memory: ``(M / k + 1) * n * N`` floats).
     index_offset : int
         Added to trajectory indices in error messages (for callers that chunk).
+    wrap : callable, optional
+        State-first ``(n, N) -> (n, N)`` map applied to the initial states and after every
+        integrator step (or ``step`` call), e.g. :meth:`densafe.Grid.wrap` for periodic axes.
+    danger : callable, optional
+        State-first danger test ``(n, N) -> bool (N,)``, evaluated at every simulated state:
+        the initial one and after every integrator substep (after ``wrap``), so a
+        trajectory that crosses a thin danger set between recorded samples is caught as
+        long as one substep lands in it.
 
     Returns
     -------
     Rollout
         ``times`` of shape ``(R,)`` and ``states`` of shape ``(R, n, N)``, float64,
-        ``R = n_steps // record_every + 1``.
+        ``R = n_steps // record_every + 1``; ``entered_danger`` and ``first_danger_time``
+        when ``danger`` is given.
 
     Raises
     ------
@@ -186,6 +212,10 @@ def rollout(
     if int(record_every) != record_every or record_every < 1:
         raise ValueError(f"`record_every` must be a positive integer, got {record_every!r}")
     n_steps, substeps, record_every = int(n_steps), int(substeps), int(record_every)
+    if wrap is not None and not callable(wrap):
+        raise TypeError("`wrap` must be a callable state map wrap(x)")
+    if danger is not None and not callable(danger):
+        raise TypeError("`danger` must be a callable test danger(x) -> bool (N,)")
     if step is None:
         if closed_loop is None or not callable(closed_loop):
             raise TypeError("`closed_loop` must be a callable f(x) when `step` is not given")
@@ -193,35 +223,72 @@ def rollout(
             raise ValueError(f"`method` must be one of {sorted(_METHODS)}, got {method!r}")
         integ = _METHODS[method]
         h = t_s / substeps
+        f = closed_loop
 
-        def advance(x: Array) -> Array:
-            for _ in range(substeps):
-                x = integ(closed_loop, x, h)
-            return x
+        def one(x: Array) -> Array:
+            return integ(f, x, h)
     else:
         if not callable(step):
             raise TypeError("`step` must be callable step(x, t_s)")
+        substeps, h = 1, t_s
+        sim = step
 
-        def advance(x: Array) -> Array:
-            return np.asarray(step(x, t_s), dtype=float)
+        def one(x: Array) -> Array:
+            return np.asarray(sim(x, t_s), dtype=float)
 
+    N = x.shape[1]
+    entered: NDArray[np.bool_] | None = None
+    first: Array | None = None
+    if wrap is not None:
+        x = _apply(wrap, x, "wrap")
     _check_finite(x, 0.0, index_offset)
+    if danger is not None:
+        entered = np.zeros(N, dtype=bool)
+        first = np.full(N, np.inf)
+        _danger_update(danger, x, 0.0, entered, first)
     R = n_steps // record_every + 1
     states = np.empty((R,) + x.shape)
     states[0] = x
     r = 1
     for j in range(1, n_steps + 1):
-        x = advance(x)
-        if x.shape != states.shape[1:]:
-            raise ValueError(
-                f"the simulator returned shape {x.shape}, expected {states.shape[1:]}"
-            )
+        for sub in range(1, substeps + 1):
+            x = one(x)
+            if x.shape != states.shape[1:]:
+                raise ValueError(
+                    f"the simulator returned shape {x.shape}, expected {states.shape[1:]}"
+                )
+            if wrap is not None:
+                x = _apply(wrap, x, "wrap")
+            if danger is not None:
+                assert entered is not None and first is not None
+                _danger_update(danger, x, (j - 1) * t_s + sub * h, entered, first)
         _check_finite(x, j * t_s, index_offset)
         if j % record_every == 0:
             states[r] = x
             r += 1
     times = t_s * record_every * np.arange(R, dtype=float)
-    return Rollout(times=times, states=states, t_s=float(t_s), record_every=record_every)
+    return Rollout(times=times, states=states, t_s=float(t_s), record_every=record_every,
+                   entered_danger=entered, first_danger_time=first)
+
+
+def _apply(fn: StateMap, x: Array, name: str) -> Array:
+    y = np.asarray(fn(x), dtype=float)
+    if y.shape != x.shape:
+        raise ValueError(f"`{name}` returned shape {y.shape}, expected {x.shape}")
+    return y
+
+
+def _danger_update(
+    danger: DangerTest, x: Array, t: float, entered: NDArray[np.bool_], first: Array
+) -> None:
+    d = np.asarray(danger(x))
+    if d.shape != entered.shape:
+        raise ValueError(f"`danger` must return shape {entered.shape}, got {d.shape}")
+    d = d.astype(bool, copy=False)
+    new = d & ~entered
+    if new.any():
+        first[new] = t
+        entered |= new
 
 
 def _check_finite(x: Array, t: float, offset: int) -> None:

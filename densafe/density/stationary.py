@@ -29,9 +29,9 @@ import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.density.characteristics import characteristics
-from densafe.density.kde import check_bandwidth, default_bandwidth, kde_on_grid
-from densafe.density.result import DensityResult
-from densafe.density.rollout import RolloutError, closed_loop, horizon_steps, rollout
+from densafe.density.kde import check_bandwidth, default_bandwidth, kde_scatter
+from densafe.density.result import DensityError, DensityResult, MassCheck
+from densafe.density.rollout import _rk4, closed_loop, horizon_steps, rollout
 from densafe.grid import Grid
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil, system_matrix
@@ -43,6 +43,7 @@ __all__ = [
     "density_adjoint",
     "density_characteristics",
     "kde_sample_weights",
+    "check_sampling_interval",
     "METHODS",
 ]
 
@@ -85,6 +86,14 @@ def kde_sample_weights(kappa: float, t_s: float, n_steps: int, total: float, N: 
 
 
 # ----------------------------------------------------------------------------- KDE
+#: Trajectories in the first chunk of :func:`density_kde` (its checks run on it first).
+PILOT_TRAJECTORIES = 1024
+#: Offenders listed in ``info["danger_trajectories"]``.
+MAX_REPORTED = 10
+#: Stated tolerance of the KDE mass identity (it holds to rounding).
+KDE_MASS_RTOL = 1e-9
+
+
 def density_kde(
     grid: Grid,
     dynamics: Any,
@@ -102,6 +111,8 @@ def density_kde(
     bandwidth: ArrayLike | None = None,
     rng: np.random.Generator | int | None = None,
     x0: ArrayLike | None = None,
+    x0_weights: ArrayLike | None = None,
+    danger: Callable[[Array], NDArray[np.bool_]] | None = None,
     max_chunk_bytes: float = 2e8,
     progress: bool = False,
 ) -> DensityResult:
@@ -110,6 +121,7 @@ def density_kde(
     Parameters
     ----------
     grid : Grid
+        Periodic axes wrap the simulated states (:meth:`Grid.wrap`) and the kernel.
     dynamics, policy :
         ``F(x, u)`` and ``u(x)``, or the closed loop ``f(x)`` with ``policy=None``; both
         None when ``step`` is given.
@@ -119,7 +131,10 @@ def density_kde(
     n_trajectories : int
         ``N``.
     t_s : float
-        Sampling interval.
+        Sampling interval. Refused (ValueError naming ``t_s``) when a recorded step of some
+        trajectory near the grid moves farther than the kernel half-width ``h_k`` on an axis
+        ``k`` (``max|F| t_s > h``): its samples would skip nodes. Checked on every chunk,
+        the first (at most 1024 trajectories) before the bulk of the work.
     horizon_tol : float
         ``M`` is the smallest with ``exp(-kappa M t_s) < horizon_tol`` (unless ``n_steps``).
     substeps, method :
@@ -132,6 +147,13 @@ def density_kde(
         Seed or generator (a fixed seed gives common random numbers across calls).
     x0 : array_like, shape (n, N), optional
         Initial states to use instead of sampling the supply.
+    x0_weights : array_like, shape (N,), optional
+        Relative weights of the initial states ``x0`` (nonnegative, normalized here to sum
+        to 1), e.g. the weights of a quadrature of ``phi_+ / Phi_+``; equal when None.
+        Trajectory ``i`` then carries ``N w_i`` times the mass of eq. (21).
+    danger : callable, optional
+        State-first danger test ``(n, N) -> bool (N,)``, evaluated at every simulated
+        state (every integrator substep), not only at the samples or the nodes.
     max_chunk_bytes : float
         Trajectories are simulated in chunks whose recorded states fit in this many bytes.
     progress : bool
@@ -142,6 +164,10 @@ def density_kde(
     DensityResult
         ``captured_fraction`` is ``kappa * sum(masses) / Phi_+``, about
         ``1 - exp(-kappa M t_s)``; ``total_mass`` is the part that lands on the grid.
+        ``mass_check``: ``sum(rho) dV = sum(masses) - outflow`` to rounding (each sample's
+        kernel is normalized on the lattice, see :mod:`densafe.density.kde`).
+        ``n_danger_trajectories`` and ``info["danger_trajectories"]`` (the first few as
+        ``(trajectory, time)``) when ``danger`` is given.
     """
     kappa = _check_common(supply, kappa, grid.ndim)
     if step is None:
@@ -150,6 +176,10 @@ def density_kde(
         if dynamics is not None or policy is not None:
             raise TypeError("give either `step` or `dynamics`/`policy`, not both")
         f = None
+    if danger is not None and not callable(danger):
+        raise TypeError("`danger` must be a callable test danger(x) -> bool (N,)")
+    if not (np.isfinite(t_s) and t_s > 0):
+        raise ValueError(f"`t_s` must be positive and finite, got {t_s}")
     gen = as_generator(rng)
     t0 = time.perf_counter()
     if x0 is None:
@@ -162,49 +192,145 @@ def density_kde(
         if X0.ndim != 2 or X0.shape[0] != grid.ndim:
             raise ValueError(f"`x0` must have shape ({grid.ndim}, N), got {X0.shape}")
         N = X0.shape[1]
+    if x0_weights is None:
+        tw = np.ones(N)
+    else:
+        if x0 is None:
+            raise TypeError("`x0_weights` needs `x0`")
+        tw = np.asarray(x0_weights, dtype=float)
+        if tw.shape != (N,) or not np.all(np.isfinite(tw)) or np.any(tw < 0) or not tw.sum() > 0:
+            raise ValueError(
+                f"`x0_weights` must be {N} finite nonnegative weights, not all zero"
+            )
+        tw = tw * (N / tw.sum())
     M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
     masses = kde_sample_weights(kappa, t_s, M, supply.total, N)
     h = None if bandwidth is None else check_bandwidth(bandwidth, grid.ndim, grid)
+    wrap = grid.wrap if grid.any_periodic else None
     chunk = max(1, min(N, int(max_chunk_bytes // (8 * grid.ndim * (M + 1)))))
-    starts = range(0, N, chunk)
+    first = min(chunk, PILOT_TRAJECTORIES)
+    bounds = [(0, first)] + [(a, min(N, a + chunk)) for a in range(first, N, chunk)]
+    it: Any = bounds
     if progress:
         from tqdm import tqdm
 
-        starts = tqdm(starts, desc="kde", unit="chunk")
+        it = tqdm(bounds, desc="kde", unit="chunk")
     rho = np.zeros(grid.shape)
+    outflow = 0.0
+    n_danger = 0
+    offenders: list[tuple[int, float]] = []
     t_sim = t_kde = 0.0
-    for a in starts:
-        b = min(N, a + chunk)
+    for a, b in it:
         ts = time.perf_counter()
-        try:
-            ro = rollout(
-                f, X0[:, a:b], t_s=t_s, n_steps=M, substeps=substeps, method=method,
-                step=step, index_offset=a,
-            )
-        except RolloutError:
-            raise
+        ro = rollout(
+            f, X0[:, a:b], t_s=t_s, n_steps=M, substeps=substeps, method=method,
+            step=step, index_offset=a, wrap=wrap, danger=danger,
+        )
         tk = time.perf_counter()
         # samples trajectory-major (neighbours in memory are neighbours in space)
         samples = np.ascontiguousarray(ro.states.transpose(1, 2, 0).reshape(grid.ndim, -1))
-        weights = np.tile(masses, b - a)
+        weights = np.outer(tw[a:b], masses).ravel()
         if h is None:
             h = default_bandwidth(grid, samples, weights)
-        rho += kde_on_grid(grid, samples, weights, h)
+        check_sampling_interval(grid, ro.states, h, t_s, index_offset=a)
+        if ro.entered_danger is not None and ro.first_danger_time is not None:
+            hit = np.flatnonzero(ro.entered_danger)
+            n_danger += int(hit.size)
+            for i in hit[: max(0, MAX_REPORTED - len(offenders))]:
+                offenders.append((int(i) + a, float(ro.first_danger_time[i])))
+        outflow += kde_scatter(grid, samples, weights, h, out=rho)
         t_sim += tk - ts
         t_kde += time.perf_counter() - tk
     assert h is not None
     expected = supply.total / kappa
-    captured = float(kappa * masses.sum() * N / supply.total)
+    deposited = float(masses.sum() * N)  # = Phi_+ captured / kappa
+    captured = float(kappa * deposited / supply.total)
+    measured = float(rho.sum() * grid.cell_volume)
+    check = MassCheck.compare(
+        "kde", deposited - outflow, measured, outflow, KDE_MASS_RTOL, scale=deposited,
+        detail=f"{100 * outflow / deposited:.3g}% of the sampled mass left the grid",
+    )
+    info: dict[str, Any] = {
+        "bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N, "chunk": chunk,
+        "outflow": outflow, "outflow_fraction": outflow / deposited,
+    }
+    if danger is not None:
+        info["danger_trajectories"] = offenders
     return DensityResult(
         density=rho,
         method="kde",
-        total_mass=float(rho.sum() * grid.cell_volume),
+        total_mass=measured,
         expected_mass=expected,
         captured_fraction=captured,
         n_samples=N * (M + 1),
         timings={"sample": t_sim, "kde": t_kde, "total": time.perf_counter() - t0},
-        info={"bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N, "chunk": chunk},
+        info=info,
+        mass_check=check,
+        n_danger_trajectories=n_danger if danger is not None else None,
     )
+
+
+def check_sampling_interval(
+    grid: Grid, states: Array, bandwidth: ArrayLike, t_s: float, *, index_offset: int = 0
+) -> float:
+    """Refuse a KDE sampling interval too coarse for the bandwidth.
+
+    A recorded step longer than the kernel half-width ``h_k`` on axis ``k`` (that is,
+    ``max|F| t_s > h``) lets a trajectory jump over nodes: its mass lands in beads, and a
+    danger set between two samples is missed. Only steps with an end within ``h`` of the
+    grid box count (outside, the samples deposit nothing); periodic axes are measured the
+    short way round.
+
+    Parameters
+    ----------
+    grid : Grid
+    states : ndarray, shape (R, n, N)
+        Recorded states (``Rollout.states``), ``t_s`` apart.
+    bandwidth : float or array_like, shape (n,)
+    t_s : float
+    index_offset : int
+        Added to trajectory indices in the message.
+
+    Returns
+    -------
+    float
+        The largest ``step_k / h_k`` met (at most 1).
+
+    Raises
+    ------
+    ValueError
+        Naming ``t_s``, the trajectory, the axis, the measured step and ``h``.
+    """
+    h = check_bandwidth(bandwidth, grid.ndim, grid)
+    X = np.asarray(states, dtype=float)
+    if X.ndim != 3 or X.shape[1] != grid.ndim:
+        raise ValueError(f"`states` must have shape (R, {grid.ndim}, N), got {X.shape}")
+    if X.shape[0] < 2 or X.shape[2] == 0:
+        return 0.0
+    near = np.ones(X.shape[:1] + X.shape[2:], dtype=bool)
+    for k in range(grid.ndim):
+        if not grid.periodic[k]:
+            near &= (X[:, k] >= grid.lo[k] - h[k]) & (X[:, k] <= grid.hi[k] + h[k])
+    rel = near[1:] | near[:-1]
+    worst = 0.0
+    for k in range(grid.ndim):
+        d = X[1:, k] - X[:-1, k]
+        if grid.periodic[k]:
+            L = float(grid.period[k])
+            d = d - L * np.round(d / L)
+        d = np.where(rel, np.abs(d), 0.0)
+        j, i = np.unravel_index(int(np.argmax(d)), d.shape)
+        m = float(d[j, i])
+        if m > h[k] * (1.0 + 1e-12):
+            raise ValueError(
+                f"`t_s` = {t_s:g} is too coarse for the KDE bandwidth: trajectory "
+                f"{int(i) + index_offset} moves {m:.4g} on axis {k} in one recorded step "
+                f"(t = {j * t_s:g} to {(j + 1) * t_s:g}), more than the kernel half-width "
+                f"h = {h[k]:.4g} (max|F| t_s > h), so its samples skip nodes; use "
+                f"t_s <= {t_s * h[k] / m:.3g} or a wider `bandwidth`"
+            )
+        worst = max(worst, m / h[k])
+    return worst
 
 
 # ------------------------------------------------------------------------- adjoint
@@ -238,6 +364,10 @@ def _solve_transposed(grid: Grid, drift: Array, kappa: float, phi: Array, solver
         )
     return rho.reshape(grid.shape), {"solver": info.method, "residual": info.residual,
                                      "iterations": info.iterations}
+
+
+#: Floor of the adjoint's stated mass tolerance (its identity holds to solver precision).
+ADJOINT_MASS_RTOL = 1e-8
 
 
 def density_adjoint(
@@ -278,6 +408,8 @@ def density_adjoint(
     -------
     DensityResult
         ``info`` holds ``residual`` and ``mass_residual`` (``kappa sum(rho) / sum(phi) - 1``).
+        ``mass_check``: ``kappa sum(rho) = sum(phi)`` within
+        ``max(1e-8, 4 sqrt(N) residual ||phi|| / sum(phi))`` (the residual bound).
     """
     kappa = _check_common(supply, kappa, grid.ndim)
     if solver not in ("auto", "direct", "iterative"):
@@ -289,19 +421,35 @@ def density_adjoint(
     rho, info = _solve_transposed(grid, drift, kappa, phi, solver, rtol)
     t2 = time.perf_counter()
     info["mass_residual"] = float(kappa * rho.sum() / phi.sum() - 1.0)
-    info["phi_mass"] = float(phi.sum() * grid.cell_volume)
+    dv = grid.cell_volume
+    info["phi_mass"] = float(phi.sum() * dv)
+    # kappa sum(rho) - sum(phi) = sum(M^T rho - phi), and |sum r| <= sqrt(N) ||r||: the
+    # identity holds to the solver's residual (it fails only if rows of A_u do not sum to 0)
+    bound = math.sqrt(grid.size) * info["residual"] * float(np.linalg.norm(phi)) / phi.sum()
+    rtol_mass = max(ADJOINT_MASS_RTOL, 4.0 * bound)
+    measured = float(rho.sum() * dv)
+    check = MassCheck.compare(
+        "adjoint", info["phi_mass"] / kappa, measured, 0.0, rtol_mass,
+        detail=f"{100 * info['phi_mass'] / supply.total:.4g}% of Phi_+ lies on the grid",
+    )
     return DensityResult(
         density=rho,
         method="adjoint",
-        total_mass=float(rho.sum() * grid.cell_volume),
+        total_mass=measured,
         expected_mass=supply.total / kappa,
         captured_fraction=1.0,
         timings={"setup": t1 - t0, "solve": t2 - t1, "total": t2 - t0},
         info=info,
+        mass_check=check,
     )
 
 
 # ----------------------------------------------------------------- characteristics
+#: Default quadrature tolerance of the characteristics mass check (relative to
+#: ``Phi_+ (1 - exp(-kappa T)) / kappa``), on top of four Monte Carlo standard errors.
+CHARACTERISTICS_MASS_RTOL = 0.02
+
+
 def density_characteristics(
     grid: Grid | ArrayLike,
     dynamics: Any,
@@ -314,31 +462,61 @@ def density_characteristics(
     horizon_tol: float = 1e-3,
     divergence: Callable[[Array], Array] | None = None,
     chunk: int = 200_000,
+    danger: Callable[[Array], NDArray[np.bool_]] | ArrayLike | None = None,
+    n_check: int = 400,
+    check_rtol: float = CHARACTERISTICS_MASS_RTOL,
+    rng: np.random.Generator | int | None = 0,
 ) -> DensityResult:
     """``rho_s`` by characteristics (eqs. 7-9): backward RK4 from every query point.
+
+    The method has no exact mass identity, and it is only as good as ``div f``: on a
+    discontinuous closed loop (a bang-bang or switching grid policy) the finite-difference
+    divergence is meaningless at the switching surfaces and ``kappa + div f > 0``
+    (Proposition 1) fails there. So on a grid, every call checks the estimate against an
+    independent one: a forward Monte Carlo of ``n_check`` trajectories from the supply,
+    ``Phi_+ E[int_0^T exp(-kappa t) 1{x(t) in box} dt]`` (the box of the nodes' cells). It
+    **refuses**, raising :class:`DensityError`, when the grid mass differs from it by more
+    than ``check_rtol`` plus four standard errors, when the mass in total or in ``danger``
+    exceeds ``Phi_+ (1 - exp(-kappa T)) / kappa``, or when the estimate is not finite.
 
     Parameters
     ----------
     grid : Grid or array_like, shape (n, *b)
-        The nodes of a grid, or arbitrary query points.
+        The nodes of a grid, or arbitrary query points (no mass check then). Periodic axes
+        wrap the backward flow.
     dynamics, policy : as :func:`density_kde`
     supply : Supply
-        Needs a density (:meth:`Supply.pdf`).
+        Needs a density (:meth:`Supply.pdf`) and, for the check, samples.
     kappa : float
     t_max : float, optional
         Horizon; default ``log(1 / horizon_tol) / kappa`` (the mass beyond it is
         ``horizon_tol`` of the total, as for the KDE).
     dt : float
-        RK4 step.
+        RK4 step (of the backward flow and of the Monte Carlo check).
     divergence : callable, optional
         ``div f`` state-first ``(n, Q) -> (Q,)``; central finite differences of ``f`` when None.
     chunk : int
         Query points integrated together.
+    danger : callable or ndarray of bool, shape ``grid.shape``, optional
+        The danger set (a state-first test, or a node mask): its mass above the total is
+        refused too.
+    n_check : int
+        Monte Carlo trajectories of the check (0 skips the Monte Carlo part, not the others).
+    check_rtol : float
+        Quadrature tolerance of the check, relative to ``Phi_+ (1 - exp(-kappa T)) / kappa``.
+    rng : Generator, int or None
+        Seed of the check's initial states (default 0: the same check on every call).
 
     Returns
     -------
     DensityResult
         ``info["min_rate"]``: the smallest ``kappa + div f`` met; Proposition 1 asks > 0.
+        ``mass_check`` (on a grid): the comparison with the Monte Carlo estimate.
+
+    Raises
+    ------
+    DensityError
+        When the estimate is inconsistent (above); the message gives the numbers and why.
     """
     on_grid = isinstance(grid, Grid)
     pts = grid.points() if isinstance(grid, Grid) else np.asarray(grid, dtype=float)
@@ -349,7 +527,20 @@ def density_characteristics(
     T = math.log(1.0 / horizon_tol) / kappa if t_max is None else float(t_max)
     if not T > 0:
         raise ValueError(f"`t_max` must be positive, got {t_max}")
+    if int(n_check) != n_check or n_check < 0:
+        raise ValueError(f"`n_check` must be a nonnegative integer, got {n_check!r}")
+    if not (np.isfinite(check_rtol) and check_rtol > 0):
+        raise ValueError(f"`check_rtol` must be positive and finite, got {check_rtol}")
+    mask = None
+    if danger is not None:
+        if callable(danger):
+            mask = np.asarray(danger(pts), dtype=bool)
+        else:
+            mask = np.asarray(danger, dtype=bool)
+        if mask.shape != pts.shape[1:]:
+            raise ValueError(f"`danger` must give shape {pts.shape[1:]}, got {mask.shape}")
     f = _as_closed_loop(dynamics, policy)
+    wrap = grid.wrap if isinstance(grid, Grid) and grid.any_periodic else None
     flat = pts.reshape(n, -1)
     out = np.empty(flat.shape[1])
     t0 = time.perf_counter()
@@ -358,21 +549,102 @@ def density_characteristics(
     for a in range(0, flat.shape[1], chunk):
         b = min(flat.shape[1], a + chunk)
         out[a:b], info = characteristics(
-            flat[:, a:b], f, supply.pdf, kappa, t_max=T, dt=dt, divergence=divergence
+            flat[:, a:b], f, supply.pdf, kappa, t_max=T, dt=dt, divergence=divergence,
+            wrap=wrap,
         )
         min_rate = min(min_rate, info["min_rate"])
     info["min_rate"] = min_rate
     rho = out.reshape(pts.shape[1:])
+    captured = 1.0 - math.exp(-kappa * T)
+    scale = supply.total * captured / kappa  # the most mass the estimate may carry
+    why = _characteristics_reasons(min_rate)
+    if not np.all(np.isfinite(rho)):
+        raise DensityError(f"density_characteristics refused: the estimate is not finite; {why}")
+    t1 = time.perf_counter()
+    check = None
+    if isinstance(grid, Grid):
+        dv = grid.cell_volume
+        measured = float(rho.sum() * dv)
+        if mask is not None:
+            info["danger_mass"] = float(rho[mask].sum() * dv)
+        if n_check > 0:
+            mc, se = _forward_box_mass(grid, f, supply, kappa, T, dt, int(n_check), rng, wrap)
+            info["check_mass"], info["check_se"] = mc, se
+            check = MassCheck.compare(
+                "characteristics", mc, measured, max(scale - mc, 0.0),
+                check_rtol + 4.0 * se / scale, scale=scale,
+                detail=f"Monte Carlo of {int(n_check)} trajectories, standard error {se:.3g}",
+            )
+        else:
+            check = MassCheck.compare("characteristics", scale, measured, 0.0, np.inf,
+                                      detail="no Monte Carlo check (n_check = 0)")
+        over = []
+        if measured > scale * (1.0 + check_rtol):
+            over.append(f"its total mass {measured:.4g} exceeds Phi_+/kappa = {scale:.4g}")
+        if mask is not None and info["danger_mass"] > scale * (1.0 + check_rtol):
+            over.append(f"its mass in the danger set {info['danger_mass']:.4g} exceeds "
+                        f"Phi_+/kappa = {scale:.4g}")
+        if over or not check.passed:
+            lead = "; ".join(over + ([check.message] if not check.passed else []))
+            raise DensityError(f"density_characteristics refused: {lead}; {why}", check)
+    info["check_seconds"] = time.perf_counter() - t1
     total = float(rho.sum() * grid.cell_volume) if isinstance(grid, Grid) else float("nan")
     return DensityResult(
         density=rho,
         method="characteristics",
         total_mass=total,
         expected_mass=supply.total / kappa,
-        captured_fraction=1.0 - math.exp(-kappa * T),
-        timings={"total": time.perf_counter() - t0},
+        captured_fraction=captured,
+        timings={"total": time.perf_counter() - t0, "check": info["check_seconds"]},
         info=info | {"on_grid": on_grid},
+        mass_check=check,
     )
+
+
+def _characteristics_reasons(min_rate: float) -> str:
+    parts = []
+    if min_rate <= 0:
+        parts.append(
+            f"kappa + div f reached {min_rate:.4g} <= 0 along the backward flow, so "
+            "Proposition 1's condition fails"
+        )
+    parts.append(
+        "the closed loop may be discontinuous (a bang-bang or switching policy), where the "
+        "finite-difference divergence is meaningless at the switching surfaces, or the grid "
+        "may not resolve the density; use method 'kde' or 'adjoint'"
+    )
+    return "; ".join(parts)
+
+
+def _forward_box_mass(
+    grid: Grid, f: Callable[[Array], Array], supply: Supply, kappa: float, T: float,
+    dt: float, n: int, rng: np.random.Generator | int | None,
+    wrap: Callable[[Array], Array] | None,
+) -> tuple[float, float]:
+    """``Phi_+ E[int_0^T e^{-kappa t} 1{x(t) in box} dt]`` and its standard error.
+
+    The box is that of the nodes' cells (half a spacing past the end nodes on bounded
+    axes), whose volume the node sum ``sum(rho) dV`` integrates over; trapezoid rule in time.
+    """
+    x = supply.sample(n, as_generator(rng))
+    steps = max(1, math.ceil(T / dt))
+    h = T / steps
+    per = np.asarray(grid.periodic, dtype=bool)
+    blo = np.where(per, -np.inf, grid.lo - 0.5 * grid.spacing)[:, None]
+    bhi = np.where(per, np.inf, grid.hi + 0.5 * grid.spacing)[:, None]
+    Y = np.zeros(n)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for j in range(steps + 1):
+            if wrap is not None:
+                x = wrap(x)
+            inside = np.all((x >= blo) & (x <= bhi), axis=0)
+            wj = h * math.exp(-kappa * j * h) * (0.5 if j in (0, steps) else 1.0)
+            Y += wj * inside
+            if j < steps:
+                x = _rk4(f, x, h)
+    mean = float(supply.total * Y.mean())
+    se = float(supply.total * Y.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
+    return mean, se
 
 
 METHODS: dict[str, Callable[..., DensityResult]] = {
