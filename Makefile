@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-slow lint bench clean
+.PHONY: install demo test test-slow lint examples bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,13 +15,18 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/densafe segway --out out/segway
+	MPLBACKEND=Agg $(BIN)/densafe run segway --out out/segway
 
 lint: $(STAMP)
 	$(BIN)/ruff check densafe tests benchmarks
 	$(BIN)/mypy
 
-test: lint
+# the user-file example of examples/, on small settings (exit 0: converged and verified safe)
+examples: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/densafe run examples/planar.toml --out out/examples/planar --quiet \
+		--set grid.shape=[31,21] --set density.bandwidth=[0.3,0.3] --set verify.samples=300
+
+test: lint examples
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)
@@ -35,3 +40,29 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache
+
+# --- MPI / PETSc backend (issue 11): Debian's petsc4py + mpi4py with the system Python
+# 3.11 and a venv of its own (numpy < 2: Debian's petsc4py is built against numpy 1.24).
+MPI_VENV := build/venv-mpi
+MPI_STAMP := $(MPI_VENV)/.installed
+MPI_ENV := PETSC_DIR=$$(ls -d /usr/lib/petscdir/petsc3.*/x86_64-linux-gnu-real | tail -n 1) \
+	NUMBA_CACHE_DIR=$(CURDIR)/build/numba-mpi OMPI_MCA_rmaps_base_oversubscribe=1 MPLBACKEND=Agg
+MPIEXEC := mpiexec --allow-run-as-root --oversubscribe
+
+$(MPI_STAMP): pyproject.toml
+	@if ! dpkg -s python3-petsc4py python3-mpi4py python3-venv >/dev/null 2>&1; then \
+		export DEBIAN_FRONTEND=noninteractive; \
+		apt-get install -y --no-install-recommends python3-petsc4py python3-mpi4py python3-venv \
+		|| { apt-get update && apt-get install -y --no-install-recommends \
+			python3-petsc4py python3-mpi4py python3-venv; }; \
+	fi
+	test -x $(MPI_VENV)/bin/python || /usr/bin/python3 -m venv --system-site-packages $(MPI_VENV)
+	$(MPI_VENV)/bin/python -m pip install -q 'numpy>=1.26,<2' 'scipy>=1.11,<1.14' \
+		'numba>=0.59,<0.61' 'pytest>=8.0' -e .
+	touch $(MPI_STAMP)
+
+test-mpi: $(MPI_STAMP)
+	$(MPI_ENV) timeout 1200 $(MPIEXEC) -n 1 $(MPI_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/mpi
+	$(MPI_ENV) timeout 1200 $(MPIEXEC) -n 2 $(MPI_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/mpi
+
+.PHONY: test-mpi

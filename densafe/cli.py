@@ -1,4 +1,8 @@
-"""``densafe``: the command line. Thin: it parses, calls the library, prints, writes files."""
+"""``densafe``: the command line. Thin: it parses, calls the app layer, prints.
+
+Exit codes: 0 converged and verified safe; 1 not converged, or some ``u*`` run unsafe;
+2 bad input (one line on stderr, no traceback); 130 interrupted.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +19,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from err
     if v <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from err
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
     return v
 
 
@@ -44,24 +58,40 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_toy(args: argparse.Namespace) -> int:
-    from densafe.systems.toy import run_toy
+    from densafe.app import run_toy
 
-    extra = {} if args.samples is None else {"samples": args.samples}
     res = run_toy(
-        args.out, seed=args.seed, grid_n=args.grid, bandwidth=args.bandwidth,
-        progress=not args.quiet, **extra,
+        args.out, samples=args.samples, seed=args.seed, grid_n=args.grid,
+        bandwidth=args.bandwidth, progress=not args.quiet,
     )
     print(res.summary())
     return 0
 
 
-def _cmd_segway(args: argparse.Namespace) -> int:
-    from densafe.app import run_segway
+def _cmd_run(args: argparse.Namespace) -> int:
+    from densafe.app import run
 
-    return run_segway(
-        config=args.config, out=args.out, density=args.density, seed=args.seed,
-        resume=args.resume, progress=not args.quiet,
-    )
+    out = args.out if args.out is not None else Path("out") / Path(str(args.scenario)).stem
+    return run(args.scenario, out, overrides=args.set or (), resume=args.resume,
+               progress=not args.quiet)
+
+
+def _cmd_segway(args: argparse.Namespace) -> int:
+    from densafe.app import run
+
+    return run(args.config if args.config is not None else "segway", args.out,
+               overrides=args.set or (), resume=args.resume, progress=not args.quiet)
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from densafe.scenario import list_scenarios, load_scenario
+
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        g = sc.grid()
+        print(f"{name:10s} system {sc.name}, {g.ndim} states, grid {'x'.join(map(str, g.shape))}"
+              f" ({g.size} nodes), density {sc.synthesis.density}")
+    return 0
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
@@ -89,24 +119,36 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--samples", type=_positive_int, default=None,
                    help="KDE trajectories (default: the library's)")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--grid", type=_positive_int, default=161, help="nodes per axis")
+    t.add_argument("--grid", type=_positive_int, default=None, help="nodes per axis (161)")
     t.add_argument("--bandwidth", type=_positive_float, default=None)
     t.add_argument("--quiet", action="store_true", help="no progress bars")
     t.set_defaults(func=_cmd_toy)
 
-    s = sub.add_parser("segway", help="Algorithm 1 on the Segway of Sec. V (the main job)")
+    r = sub.add_parser("run", help="Algorithm 1 on a scenario, then verification and figures")
+    r.add_argument("scenario", help="a shipped scenario (see `densafe list`) or a TOML file")
+    r.add_argument("--out", type=Path, default=None, help="run folder (default out/NAME)")
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override one key, e.g. --set grid.shape=[21,15,12] (repeatable)")
+    r.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+    r.set_defaults(func=_cmd_run)
+
+    s = sub.add_parser("segway", help="the Segway of Sec. V: `densafe run segway`")
     s.add_argument("--config", type=Path, default=None, help="scenario TOML (default: shipped)")
     s.add_argument("--out", type=Path, default=Path("out/segway"))
-    s.add_argument("--density", choices=["kde", "adjoint"], default=None)
-    s.add_argument("--seed", type=int, default=None)
-    s.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint dir")
+    s.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE")
+    s.add_argument("--resume", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_segway)
 
-    v = sub.add_parser("verify", help="Monte Carlo safety check of a synthesized controller")
+    ls = sub.add_parser("list", help="the shipped scenarios")
+    ls.set_defaults(func=_cmd_list)
+
+    v = sub.add_parser("verify", help="Monte Carlo safety check of a run folder (any system)")
     v.add_argument("dir", type=Path)
-    v.add_argument("--samples", type=_positive_int, default=10_000)
-    v.add_argument("--seed", type=int, default=1)
+    v.add_argument("--samples", type=_positive_int, default=None,
+                   help="runs per controller (default: the scenario's verify.samples)")
+    v.add_argument("--seed", type=_nonneg_int, default=None)
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=_cmd_verify)
     return p
@@ -116,8 +158,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, FileNotFoundError) as err:
-        print(f"densafe {args.command}: error: {err}", file=sys.stderr)
+    except (ValueError, TypeError, OSError, MemoryError) as err:
+        msg = str(err) or type(err).__name__
+        if isinstance(err, OSError) and err.filename is not None and str(err.filename) not in msg:
+            msg = f"{err.filename}: {msg}"
+        print(f"densafe {args.command}: error: {msg.splitlines()[0] if msg else msg}",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"densafe {args.command}: interrupted", file=sys.stderr)

@@ -1,24 +1,34 @@
-"""Figures. Matplotlib is imported inside each function and drawn on an Agg canvas, so
-nothing here needs a display or touches pyplot's global state."""
+"""Figures, for any system. They take arrays, never result objects.
+
+Matplotlib is imported inside each function and drawn on an Agg canvas, so nothing here
+needs a display or touches pyplot's global state. Every file is written atomically
+(:mod:`densafe.io`).
+"""
 
 from __future__ import annotations
 
+import io as _bytes_io
 import os
-from typing import TYPE_CHECKING
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
+
+from densafe import io
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from densafe.scenario import SegwayScenario
-    from densafe.synthesis import SynthesisResult
-    from densafe.systems.toy import ToyResult
+__all__ = ["new_figure", "save_figure", "plot_toy", "plot_slices", "plot_trajectories",
+           "plot_history"]
 
-__all__ = ["plot_toy", "plot_segway_paths", "plot_segway_inputs", "plot_slices", "plot_history"]
+Array = NDArray[np.float64]
 
 
-def _figure(figsize: tuple[float, float]) -> Figure:
+def new_figure(figsize: tuple[float, float]) -> Figure:
+    """A matplotlib Figure on an Agg canvas (no pyplot, no display)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -27,44 +37,34 @@ def _figure(figsize: tuple[float, float]) -> Figure:
     return fig
 
 
-def _save(fig: Figure, path: str | os.PathLike[str], dpi: int = 110) -> None:
-    """Write the figure atomically: a temporary name in the same folder, then a rename."""
-    p = os.fspath(path)
-    root, ext = os.path.splitext(p)
-    tmp = f"{root}.tmp{os.getpid()}{ext}"
-    try:
-        fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """Render ``fig`` and write it to ``path`` atomically (format from the suffix)."""
+    p = Path(path)
+    buf = _bytes_io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format=p.suffix.lstrip(".") or "png")
+    data = buf.getvalue()
+    io._atomic(p, lambda fh: fh.write(data), "wb")
+    return p
 
 
-def plot_toy(result: ToyResult, path: str | os.PathLike[str]) -> None:
+def plot_toy(axes: Sequence[Array], rho_ode: Array, rho_kde: Array, rho_adjoint: Array,
+             path: str | os.PathLike[str]) -> None:
     """Fig. 3: the toy densities by characteristics, KDE and the adjoint, and KDE - ODE.
 
     Parameters
     ----------
-    result : ToyResult
+    axes : two ndarrays
+        Node coordinates of the two grid axes.
+    rho_ode, rho_kde, rho_adjoint : ndarray, shape (len(axes[0]), len(axes[1]))
     path : path
-        Output image (format from the suffix).
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    g = result.grid
-    x0, x1 = g.axes
+    x0, x1 = axes
     extent = (float(x0[0]), float(x0[-1]), float(x1[0]), float(x1[-1]))
-    ode, kde, adj = result.rho_ode, result.rho_kde, result.rho_adjoint
-    vmax = float(max(ode.max(), kde.max(), adj.max()))
-    fig = Figure(figsize=(16, 4.2), constrained_layout=True)
-    FigureCanvasAgg(fig)
+    vmax = float(max(rho_ode.max(), rho_kde.max(), rho_adjoint.max()))
+    fig = new_figure((16, 4.2))
     axs = fig.subplots(1, 4)
-    panels = [
-        (ode, "characteristics (ODE)"),
-        (kde, "kernel density estimation"),
-        (adj, "discrete adjoint"),
-    ]
+    panels = [(rho_ode, "characteristics (ODE)"), (rho_kde, "kernel density estimation"),
+              (rho_adjoint, "discrete adjoint")]
     im = None
     for ax, (rho, title) in zip(axs[:3], panels, strict=True):
         # arrays are [i, j] = (axis_0[i], axis_1[j]): transpose so that x_0 is horizontal
@@ -75,133 +75,153 @@ def plot_toy(result: ToyResult, path: str | os.PathLike[str]) -> None:
         ax.set_ylabel("$x_2$")
     assert im is not None
     fig.colorbar(im, ax=axs[:3].tolist(), shrink=0.8, label=r"$\rho_s$")
-    d = kde - ode
+    d = rho_kde - rho_ode
     lim = float(np.abs(d).max()) or 1.0
     im2 = axs[3].imshow(d.T, origin="lower", extent=extent, vmin=-lim, vmax=lim,
                         cmap="RdBu_r", aspect="equal")
-    l1, _ = result.differences[("kde", "characteristics")]
+    l1 = float(np.abs(d).sum() / np.abs(rho_ode).sum())
     axs[3].set_title(f"KDE - ODE (rel. L1 {100 * l1:.2f}%)")
     axs[3].set_xlabel("$x_1$")
     fig.colorbar(im2, ax=axs[3], shrink=0.8)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
-def _segway_outline(ax: object, sc: SegwayScenario, x: np.ndarray, color: str,
-                    alpha: float) -> None:
-    """Wheel and pole of the Segway at state ``x`` (4,), drawn into ``ax``."""
-    from matplotlib.patches import Circle
-
-    from densafe.systems.segway import pole_tip
-
-    p = sc.params
-    s, th = float(x[0]), float(x[2])
-    tip = pole_tip(np.asarray(x, dtype=float)[:, None], p)[:, 0]
-    wheel = Circle((s, p.r), p.r, fill=False, color=color, alpha=alpha)
-    ax.add_patch(wheel)  # type: ignore[attr-defined]
-    # the body from the axle along theta, and the pole to its tip
-    top = (s + 0.5 * np.sin(th), p.r + 0.5 * np.cos(th))
-    ax.plot([s, top[0]], [p.r, top[1]], color=color, alpha=alpha, lw=3)  # type: ignore[attr-defined]
-    ax.plot([s, tip[0]], [p.r, tip[1]], color=color, alpha=alpha, lw=1)  # type: ignore[attr-defined]
+def _plane(field: Array, plane: tuple[int, int], at: Sequence[int], reduce: str) -> Array:
+    """The 2-D field over the ``plane`` axes: other axes at index ``at`` or reduced."""
+    i, j = plane
+    n = field.ndim
+    if reduce == "slice":
+        idx: list[Any] = [slice(None) if k in plane else int(at[k]) for k in range(n)]
+        out = field[tuple(idx)]
+    else:
+        others = tuple(k for k in range(n) if k not in plane)
+        out = field.max(axis=others) if others else field
+    return np.asarray(out if i < j else out.T)
 
 
-def plot_segway_paths(sc: SegwayScenario, t: np.ndarray, x_u0: np.ndarray, x_us: np.ndarray,
-                      path: str | os.PathLike[str]) -> None:
-    """Fig. 4: the Segway and its pole-tip path past the obstacle, ``u0`` against ``u*``.
+def plot_slices(axes: Sequence[Array], fields: Mapping[str, Array], danger: NDArray[np.bool_],
+                plane: tuple[int, int], names: Sequence[str], path: str | os.PathLike[str],
+                *, at: Sequence[int] | None = None, maxed: Sequence[str] = ()) -> None:
+    """Slices of grid fields (V, rho, sigma, policy, ...) in the plane of two state axes.
 
     Parameters
     ----------
-    t : ndarray, shape (T,)
-    x_u0, x_us : ndarray, shape (T, 4)
-        Trajectories from the same initial state under ``u0`` and ``u*``.
+    axes : sequence of ndarray
+        Node coordinates per grid axis.
+    fields : mapping of title to ndarray, shape grid.shape
+        One panel each, with a colorbar.
+    danger : ndarray of bool, shape grid.shape
+        Outlined in white (its projection: any over the other axes).
+    plane : (int, int)
+        The two axes shown (horizontal, vertical).
+    names : sequence of str
+        Axis labels, one per state.
+    at : sequence of int, optional
+        Node index of every other axis for sliced fields (default: the middle node).
+    maxed : sequence of str
+        Titles of fields shown as their maximum over the other axes instead of a slice.
     """
-    from matplotlib.patches import Circle
-
-    from densafe.systems.segway import pole_tip
-
-    fig = _figure((11, 4.5))
-    ax = fig.subplots()
-    c = sc.danger.obstacle_center
-    ax.add_patch(Circle((float(c[0]), float(c[1])), sc.danger.obstacle_radius, color="0.35",
-                        alpha=0.6, label="obstacle"))
-    for x, col, name in ((x_u0, "tab:blue", "legacy $u_0$"), (x_us, "tab:red", "safe $u^*$")):
-        tip = pole_tip(x.T, sc.params)
-        ax.plot(tip[0], tip[1], ":", color=col, lw=2, label=f"pole tip, {name}")
-        for k in np.linspace(0, len(t) - 1, 7).astype(int):
-            _segway_outline(ax, sc, x[k], col, 0.35)
-    ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_aspect("equal")
-    ax.set_xlabel("horizontal position (m)")
-    ax.set_ylabel("height (m)")
-    ax.set_ylim(-0.05, 1.4)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title("Fig. 4: pole-tip paths past the obstacle")
-    _save(fig, path)
-
-
-def plot_segway_inputs(t: np.ndarray, u_star: np.ndarray, u0_along: np.ndarray,
-                       path: str | os.PathLike[str]) -> None:
-    """Fig. 6: the safe input ``u*`` and the legacy ``u0`` along the closed loop of ``u*``."""
-    fig = _figure((8, 3.5))
-    ax = fig.subplots()
-    ax.plot(t, u_star, color="tab:red", label="safe $u^*$")
-    ax.plot(t, u0_along, color="tab:blue", label="legacy $u_0(x(t))$")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("torque (N m)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    ax.set_title("Fig. 6: input signals")
-    _save(fig, path)
-
-
-def plot_slices(result: SynthesisResult, path: str | os.PathLike[str],
-                v_slice: float = 0.6) -> None:
-    """Slices of V, rho_s and sigma in the (s, theta) plane.
-
-    V at the nodes nearest ``v = v_slice``, ``theta_dot = 0``; rho_s and sigma as their
-    maxima over (v, theta_dot), with the danger set's outline.
-    """
-    g = result.grid
-    ax_s, ax_v, ax_th, ax_thd = g.axes
-    iv = int(np.argmin(np.abs(ax_v - v_slice)))
-    ithd = int(np.argmin(np.abs(ax_thd)))
-    extent = (float(ax_s[0]), float(ax_s[-1]), float(ax_th[0]), float(ax_th[-1]))
-    panels = [
-        (result.value[:, iv, :, ithd],
-         f"V at v={ax_v[iv]:.2f}, $\\dot\\theta$={ax_thd[ithd]:.2f}"),
-        (result.density.max(axis=(1, 3)), r"$\rho_s$, max over v, $\dot\theta$"),
-        (result.sigma.max(axis=(1, 3)), r"$\sigma$, max over v, $\dot\theta$"),
-    ]
-    danger = result.danger.any(axis=(1, 3))
-    fig = _figure((15, 4))
-    axs = fig.subplots(1, 3)
-    for ax, (field, title) in zip(axs, panels, strict=True):
-        im = ax.imshow(field.T, origin="lower", extent=extent, aspect="auto", cmap="viridis")
-        ax.contour(ax_s, ax_th, danger.T.astype(float), levels=[0.5], colors="w",
-                   linewidths=1)
-        ax.set_title(title)
-        ax.set_xlabel("s (m)")
-        ax.set_ylabel(r"$\theta$ (rad)")
+    n = len(axes)
+    a, b = plane
+    if a == b:
+        raise ValueError(f"`plane` needs two different axes, got {plane}")
+    at_ = list(at) if at is not None else [len(ax) // 2 for ax in axes]
+    others = [k for k in range(n) if k not in plane]
+    where = ", ".join(f"{names[k]} = {axes[k][at_[k]]:.3g}" for k in others)
+    ext = (float(axes[a][0]), float(axes[a][-1]), float(axes[b][0]), float(axes[b][-1]))
+    dmask = _plane(danger.astype(float), plane, at_, "max")
+    k = len(fields)
+    fig = new_figure((4.6 * k, 4.0))
+    axs = np.atleast_1d(fig.subplots(1, k))
+    for ax, (title, f) in zip(axs, fields.items(), strict=True):
+        mode = "max" if title in maxed else "slice"
+        img = _plane(np.asarray(f, dtype=float), plane, at_, mode)
+        im = ax.imshow(img.T, origin="lower", extent=ext, aspect="auto", cmap="viridis")
+        if dmask.any() and not dmask.all():
+            ax.contour(axes[a], axes[b], dmask.T, levels=[0.5], colors="w", linewidths=1)
+        sub = ("max over the other axes" if mode == "max" else where) if others else ""
+        ax.set_title(f"{title}\n{sub}" if sub else title, fontsize=9)
+        ax.set_xlabel(names[a])
+        ax.set_ylabel(names[b])
         fig.colorbar(im, ax=ax, shrink=0.85)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
-def plot_history(history: list[dict[str, float]], path: str | os.PathLike[str]) -> None:
-    """Convergence of Algorithm 1: density excess in X_d, costs and multiplier size."""
+def plot_trajectories(runs: Mapping[str, Array], plane: tuple[int, int], names: Sequence[str],
+                      path: str | os.PathLike[str], *,
+                      danger: tuple[Array, Array, NDArray[np.bool_]] | None = None,
+                      title: str = "sample trajectories") -> None:
+    """Sample closed-loop runs projected on two state axes.
+
+    Parameters
+    ----------
+    runs : mapping of label to ndarray, shape (T, n, N)
+        Recorded states per controller (e.g. ``{"u*": ..., "u0": ...}``).
+    plane : (int, int)
+    names : sequence of str
+    danger : (x_axis, y_axis, mask), optional
+        The danger set's projection on the plane, ``mask`` of shape
+        ``(len(x_axis), len(y_axis))``; drawn filled.
+    """
+    a, b = plane
+    fig = new_figure((7.5, 5.5))
+    ax = fig.subplots()
+    if danger is not None:
+        gx, gy, mask = danger
+        if mask.any():
+            ax.contourf(gx, gy, mask.T.astype(float), levels=[0.5, 1.5], colors=["0.6"],
+                        alpha=0.6)
+            ax.contour(gx, gy, mask.T.astype(float), levels=[0.5], colors="0.3",
+                       linewidths=1)
+    colours = ["tab:red", "tab:blue", "tab:green", "tab:orange"]
+    for (label, X), col in zip(runs.items(), colours, strict=False):
+        X = np.asarray(X)
+        for r in range(X.shape[2]):
+            xs, ys = X[:, a, r].copy(), X[:, b, r].copy()
+            # break the line where a periodic coordinate wraps
+            jump = np.zeros(xs.size, dtype=bool)
+            for v in (xs, ys):
+                d = np.abs(np.diff(v))
+                if d.size:
+                    jump[1:] |= d > 0.5 * (np.nanmax(v) - np.nanmin(v) + 1e-300)
+            xs[jump], ys[jump] = np.nan, np.nan
+            ax.plot(xs, ys, color=col, lw=1, alpha=0.7, label=label if r == 0 else None)
+            ax.plot(X[0, a, r], X[0, b, r], "o", color=col, ms=3)
+    ax.set_xlabel(names[a])
+    ax.set_ylabel(names[b])
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def plot_history(history: Sequence[Mapping[str, Any]], path: str | os.PathLike[str]) -> None:
+    """Convergence of Algorithm 1: the danger mass (fraction and peak excess), the primal,
+    dual and penalty costs, and the multiplier's size, per iteration."""
     k = np.array([h["iteration"] for h in history])
-    fig = _figure((12, 3.6))
+
+    def col(key: str) -> Array:
+        return np.array([float(h.get(key, np.nan) if h.get(key) is not None else np.nan)
+                         for h in history])
+
+    fig = new_figure((13, 3.8))
     axs = fig.subplots(1, 3)
-    exc = np.array([h["excess"] for h in history])
-    axs[0].semilogy(k, np.maximum(exc, 1e-12), "o-", ms=3)
-    axs[0].set_title(r"max$_{X_d}$ $(\rho_s - \rho^{max})^+$")
-    axs[1].plot(k, [h["primal_cost"] for h in history], "o-", ms=3,
-                label=r"$\langle\phi_+, V\rangle$")
-    axs[1].plot(k, [h["dual_cost"] for h in history], "s-", ms=3,
-                label=r"$\langle\rho, C_u\rangle$")
+    if any("danger_fraction" in h for h in history):
+        axs[0].semilogy(k, np.maximum(col("danger_fraction"), 1e-12), "o-", ms=3,
+                        label=r"$\kappa$ mass$(X_d)/\Phi_+$")
+    axs[0].semilogy(k, np.maximum(col("excess"), 1e-12), "s-", ms=3,
+                    label=r"max$_{X_d}(\rho_s - \rho^{max})^+$")
+    axs[0].legend(fontsize=8)
+    axs[0].set_title("density in the danger set")
+    axs[1].plot(k, col("primal_cost"), "o-", ms=3, label=r"primal $\langle\phi_+, V\rangle$")
+    axs[1].plot(k, col("dual_cost"), "s-", ms=3, label=r"dual $\langle\rho, C_u\rangle$")
+    axs[1].plot(k, col("penalty_cost"), "^-", ms=3,
+                label=r"penalty $\langle\rho, \sigma\rangle$")
     axs[1].legend(fontsize=8)
     axs[1].set_title("costs")
-    axs[2].semilogy(k, np.maximum([h["sigma_max"] for h in history], 1e-12), "o-", ms=3)
+    axs[2].semilogy(k, np.maximum(col("sigma_max"), 1e-12), "o-", ms=3)
     axs[2].set_title(r"max $\sigma$")
     for ax in axs:
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
-    _save(fig, path)
+    save_figure(fig, path)

@@ -1,576 +1,545 @@
-"""TOML scenarios, loaded into frozen, validated dataclasses (one field per TOML key).
+"""Scenario files: one TOML file (or a shipped name) for one run of any system.
 
-The shipped scenario is ``densafe/scenarios/segway.toml`` (Sec. V). Every section of the file
-maps one-to-one onto a dataclass below; unknown or missing keys raise :class:`ValueError`
-naming ``section.key``.
+Sections map one-to-one onto library settings:
+
+``[system]``
+    ``name = "dubins"`` (a shipped system) or ``file = "my_robot.py"`` (a user's module,
+    relative to the TOML file), ``kappa`` (the discount; the system's own by default), and
+    the system's keys in ``[system.params]`` (its ``Params`` dataclass, field for field).
+``[grid]``
+    ``lo``, ``hi``, ``shape``, ``periodic`` (one bool per axis, default all false):
+    :class:`~densafe.grid.Grid`.
+``[supply]``
+    The paper's ``phi_+``, a truncated Gaussian: ``mean``, ``cov`` (a list for a diagonal,
+    or a full matrix), ``lo``, ``hi`` (the box ``X0``), ``intensity`` (default 1).
+``[synthesis]``
+    :class:`densafe.synthesis.SynthesisSettings`, field for field.
+``[density]``
+    Keyword options of the density method that ``synthesis.density`` names (e.g.
+    ``n_trajectories``, ``t_s``, ``bandwidth`` for KDE).
+``[verify]``
+    :class:`VerifySettings`: the Monte Carlo check.
+
+``base = "NAME"`` starts from a shipped scenario and deep-merges this file over it, so a
+file may hold only what it changes (a list, such as the obstacles, is replaced whole; a
+different ``system.name``/``file`` replaces the base's whole ``[system]``). Unknown keys are
+errors that name the key. :meth:`Scenario.to_dict` is the resolved scenario, every key with
+its default filled in, under the TOML's names; ``densafe run`` writes it to
+``scenario.json``, which :func:`load_scenario` reads back.
 
 Examples
 --------
->>> from densafe.scenario import load_scenario
->>> sc = load_scenario()
->>> sc.grid().size
-148176
+>>> from densafe.scenario import load_scenario, list_scenarios
+>>> "dubins" in list_scenarios()
+True
+>>> sc = load_scenario("dubins", overrides=["grid.shape=[21, 15, 12]"])
+>>> sc.grid().shape
+(21, 15, 12)
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import inspect
+import json
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
-from densafe.problem import ControlAffine, QuadraticCost, as_input_box
-from densafe.systems.segway import (
-    MODELS,
-    LegacyController,
-    Obstacle,
-    SegwayParams,
-    in_danger,
-    pole_tip,
-    segway_dynamics,
-)
+from densafe.problem import SafeControlProblem
+from densafe.supply import TruncatedGaussian
+from densafe.systems import System, load_system, params_to_dict
 
-__all__ = [
-    "ModelConfig",
-    "LegacyConfig",
-    "DangerConfig",
-    "InputConfig",
-    "SupplyConfig",
-    "GridConfig",
-    "SynthesisConfig",
-    "VerifyConfig",
-    "SegwayScenario",
-    "load_scenario",
-    "default_scenario_path",
-    "tip_in_obstacle_probability",
-]
+__all__ = ["Scenario", "VerifySettings", "load_scenario", "list_scenarios", "scenario_path",
+           "scenario_from_dict", "parse_override", "merge", "synthesis_settings_class"]
 
-Array = NDArray[np.float64]
-N_STATES = 4
-GRID_SIZE = 148176  # the paper's grid (Sec. IV); informative, not enforced
-X0_OBSTACLE_TOL = 1e-4  # largest phi_+ probability of starting with the tip in the obstacle
+SECTIONS = ("system", "grid", "supply", "synthesis", "density", "verify")
+TOP_KEYS = ("base",) + SECTIONS
+DENSITY_RESERVED = ("grid", "dynamics", "policy", "supply", "kappa", "rng", "progress", "x0",
+                    "step", "divergence", "danger")
 
 
-def _fail(section: str, key: str, msg: str) -> ValueError:
-    return ValueError(f"`{section}.{key}` {msg}")
+# ---------------------------------------------------------------------- value checks
+def _fail(key: str, msg: str) -> ValueError:
+    return ValueError(f"`{key}` {msg}")
 
 
-def _num(
-    section: str, key: str, val: Any, *, positive: bool = False, nonneg: bool = False
-) -> float:
-    if isinstance(val, bool) or not isinstance(val, int | float):
-        raise _fail(section, key, f"must be a number, got {val!r}")
-    x = float(val)
-    if not math.isfinite(x):
-        raise _fail(section, key, f"must be finite, got {val!r}")
-    if positive and not x > 0:
-        raise _fail(section, key, f"must be positive, got {val!r}")
-    if nonneg and x < 0:
-        raise _fail(section, key, f"must be non-negative, got {val!r}")
-    return x
+def _num(key: str, v: Any, *, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise _fail(key, f"must be a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise _fail(key, f"must be positive, got {v!r}")
+    return float(v)
 
 
-def _int(section: str, key: str, val: Any, *, minimum: int = 0) -> int:
-    if isinstance(val, bool) or not isinstance(val, int):
-        raise _fail(section, key, f"must be an integer, got {val!r}")
-    if val < minimum:
-        raise _fail(section, key, f"must be at least {minimum}, got {val!r}")
-    return int(val)
+def _int(key: str, v: Any, minimum: int = 0) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+        raise _fail(key, f"must be an integer >= {minimum}, got {v!r}")
+    return int(v)
 
 
-def _vec(section: str, key: str, val: Any, n: int) -> tuple[float, ...]:
-    try:
-        a = np.asarray(val, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise _fail(section, key, f"must be a list of {n} numbers, got {val!r}") from err
-    if a.shape != (n,):
-        raise _fail(section, key, f"must be a list of {n} numbers, got {val!r}")
-    if not np.all(np.isfinite(a)):
-        raise _fail(section, key, f"must be finite, got {val!r}")
-    return tuple(float(v) for v in a)
+def _vec(key: str, v: Any, n: int | None = None) -> tuple[float, ...]:
+    if not isinstance(v, list | tuple) or (n is not None and len(v) != n) or not v:
+        want = f"{n} numbers" if n else "numbers"
+        raise _fail(key, f"must be a list of {want}, got {v!r}")
+    return tuple(_num(key, x) for x in v)
 
 
-class _Section:
-    """Mixin: build from a TOML table, rejecting unknown and missing keys."""
-
-    SECTION = ""
-
-    @classmethod
-    def from_dict(cls, table: Mapping[str, Any]) -> Any:
-        if not isinstance(table, Mapping):
-            raise ValueError(f"`[{cls.SECTION}]` must be a table, got {table!r}")
-        names = [f.name for f in dataclasses.fields(cls) if f.init]  # type: ignore[arg-type]
-        unknown = sorted(set(table) - set(names))
-        if unknown:
-            raise ValueError(
-                f"unknown key `{cls.SECTION}.{unknown[0]}` in section [{cls.SECTION}] "
-                f"(allowed: {', '.join(names)})"
-            )
-        missing = [k for k in names if k not in table]
-        if missing:
-            raise ValueError(f"missing value `{cls.SECTION}.{missing[0]}` in [{cls.SECTION}]")
-        return cls(**dict(table))
-
-    def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            v = getattr(self, f.name)
-            out[f.name] = list(v) if isinstance(v, tuple) else v
-        return out
+def _table(key: str, t: Any, allowed: Sequence[str]) -> dict[str, Any]:
+    if not isinstance(t, Mapping):
+        raise ValueError(f"`[{key}]` must be a table, got {t!r}")
+    unknown = sorted(set(t) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown key `{key}.{unknown[0]}` in [{key}] "
+                         f"(allowed: {', '.join(allowed)})")
+    return dict(t)
 
 
+# ---------------------------------------------------------------------- settings
 @dataclass(frozen=True)
-class ModelConfig(_Section):
-    """``[model]``: which form of eq. (24), and the platform constants (see SegwayParams)."""
+class VerifySettings:
+    """``[verify]``: the Monte Carlo check (:func:`densafe.verify.verify`).
 
-    SECTION = "model"
-    model: str
-    M: float
-    m: float
-    l: float
-    r: float
-    J_e: float
-    g: float
-
-    def __post_init__(self) -> None:
-        if self.model not in MODELS:
-            raise _fail("model", "model", f"must be one of {MODELS}, got {self.model!r}")
-        for k in ("M", "m", "l", "r", "J_e", "g"):
-            object.__setattr__(self, k, _num("model", k, getattr(self, k), positive=True))
-
-
-@dataclass(frozen=True)
-class LegacyConfig(_Section):
-    """``[legacy]``: LQR weights (``Q`` diagonal, scalar ``R``), ``eta`` and ``s_des`` (eq. 25)."""
-
-    SECTION = "legacy"
-    Q: tuple[float, ...]
-    R: float
-    eta: float
-    s_des: float
-
-    def __post_init__(self) -> None:
-        Q = _vec("legacy", "Q", self.Q, N_STATES)
-        if any(q < 0 for q in Q) or not any(q > 0 for q in Q):
-            raise _fail("legacy", "Q", f"must be non-negative and not all zero, got {self.Q!r}")
-        object.__setattr__(self, "Q", Q)
-        object.__setattr__(self, "R", _num("legacy", "R", self.R, positive=True))
-        object.__setattr__(self, "eta", _num("legacy", "eta", self.eta, positive=True))
-        object.__setattr__(self, "s_des", _num("legacy", "s_des", self.s_des))
-
-
-@dataclass(frozen=True)
-class DangerConfig(_Section):
-    """``[danger]``: pole geometry and the danger set of eq. (27), and the grid margin."""
-
-    SECTION = "danger"
-    L: float
-    theta0: float
-    obstacle_center: tuple[float, ...]
-    obstacle_radius: float
-    theta_max: float
-    margin: float
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "L", _num("danger", "L", self.L, positive=True))
-        object.__setattr__(self, "theta0", _num("danger", "theta0", self.theta0))
-        object.__setattr__(
-            self, "obstacle_center", _vec("danger", "obstacle_center", self.obstacle_center, 2)
-        )
-        r = _num("danger", "obstacle_radius", self.obstacle_radius, positive=True)
-        object.__setattr__(self, "obstacle_radius", r)
-        tm = _num("danger", "theta_max", self.theta_max, positive=True)
-        if tm >= math.pi / 2:
-            raise _fail("danger", "theta_max", f"must be below pi/2, got {self.theta_max!r}")
-        object.__setattr__(self, "theta_max", tm)
-        object.__setattr__(self, "margin", _num("danger", "margin", self.margin, nonneg=True))
-
-
-@dataclass(frozen=True)
-class InputConfig(_Section):
-    """``[input]``: the torque box ``U = [u_lo, u_hi]`` (N m)."""
-
-    SECTION = "input"
-    u_lo: float
-    u_hi: float
-
-    def __post_init__(self) -> None:
-        lo = _num("input", "u_lo", self.u_lo)
-        hi = _num("input", "u_hi", self.u_hi)
-        if not lo < hi:
-            raise _fail("input", "u_lo", f"must be below `input.u_hi`, got {lo} >= {hi}")
-        object.__setattr__(self, "u_lo", lo)
-        object.__setattr__(self, "u_hi", hi)
-
-
-@dataclass(frozen=True)
-class SupplyConfig(_Section):
-    """``[supply]``: ``phi_+ = nu N(mu, diag(Sigma))`` truncated to ``X0 = [X0_lo, X0_hi]``."""
-
-    SECTION = "supply"
-    X0_lo: tuple[float, ...]
-    X0_hi: tuple[float, ...]
-    mu: tuple[float, ...]
-    Sigma: tuple[float, ...]
-    nu: float
-
-    def __post_init__(self) -> None:
-        for k in ("X0_lo", "X0_hi", "mu", "Sigma"):
-            object.__setattr__(self, k, _vec("supply", k, getattr(self, k), N_STATES))
-        if any(a >= b for a, b in zip(self.X0_lo, self.X0_hi, strict=True)):
-            raise _fail("supply", "X0_lo", "must be below `supply.X0_hi` on every axis")
-        if any(s <= 0 for s in self.Sigma):
-            raise _fail("supply", "Sigma", f"(the diagonal) must be positive, got {self.Sigma}")
-        object.__setattr__(self, "nu", _num("supply", "nu", self.nu, positive=True))
-
-
-@dataclass(frozen=True)
-class GridConfig(_Section):
-    """``[grid]``: box and nodes per axis of the HJB grid."""
-
-    SECTION = "grid"
-    lo: tuple[float, ...]
-    hi: tuple[float, ...]
-    shape: tuple[int, ...]
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "lo", _vec("grid", "lo", self.lo, N_STATES))
-        object.__setattr__(self, "hi", _vec("grid", "hi", self.hi, N_STATES))
-        if any(a >= b for a, b in zip(self.lo, self.hi, strict=True)):
-            raise _fail("grid", "lo", "must be below `grid.hi` on every axis")
-        shp = self.shape
-        if not isinstance(shp, list | tuple) or len(shp) != N_STATES:
-            raise _fail("grid", "shape", f"must be a list of {N_STATES} integers, got {shp!r}")
-        object.__setattr__(
-            self, "shape", tuple(_int("grid", "shape", s, minimum=2) for s in shp)
-        )
-
-
-@dataclass(frozen=True)
-class SynthesisConfig(_Section):
-    """``[synthesis]``: Algorithm 1 and KDE settings (eqs. 21-23); ``horizon`` in seconds."""
-
-    SECTION = "synthesis"
-    kappa: float
-    alpha: float
-    rho_max: float
-    eps: float
-    max_iter: int
-    bandwidth: float
-    t_s: float
-    N: int
-    horizon: float
-    seed: int
-
-    def __post_init__(self) -> None:
-        s = "synthesis"
-        object.__setattr__(self, "kappa", _num(s, "kappa", self.kappa, positive=True))
-        object.__setattr__(self, "alpha", _num(s, "alpha", self.alpha, positive=True))
-        object.__setattr__(self, "rho_max", _num(s, "rho_max", self.rho_max, nonneg=True))
-        object.__setattr__(self, "eps", _num(s, "eps", self.eps, positive=True))
-        object.__setattr__(self, "max_iter", _int(s, "max_iter", self.max_iter, minimum=1))
-        object.__setattr__(self, "bandwidth", _num(s, "bandwidth", self.bandwidth, positive=True))
-        object.__setattr__(self, "t_s", _num(s, "t_s", self.t_s, positive=True))
-        object.__setattr__(self, "N", _int(s, "N", self.N, minimum=1))
-        object.__setattr__(self, "horizon", _num(s, "horizon", self.horizon, positive=True))
-        object.__setattr__(self, "seed", _int(s, "seed", self.seed))
-
-
-@dataclass(frozen=True)
-class VerifyConfig(_Section):
-    """``[verify]``: Monte Carlo check settings (RK4 step ``dt`` at most 1 ms)."""
-
-    SECTION = "verify"
-    dt: float
-    samples: int
-    seed: int
-
-    def __post_init__(self) -> None:
-        dt = _num("verify", "dt", self.dt, positive=True)
-        if dt > 1e-3:
-            raise _fail("verify", "dt", f"must be at most 1e-3 s, got {dt}")
-        object.__setattr__(self, "dt", dt)
-        object.__setattr__(self, "samples", _int("verify", "samples", self.samples, minimum=1))
-        object.__setattr__(self, "seed", _int("verify", "seed", self.seed))
-
-
-_SECTIONS: dict[str, type[_Section]] = {
-    "model": ModelConfig,
-    "legacy": LegacyConfig,
-    "danger": DangerConfig,
-    "input": InputConfig,
-    "supply": SupplyConfig,
-    "grid": GridConfig,
-    "synthesis": SynthesisConfig,
-    "verify": VerifyConfig,
-}
-
-# theta values of X0 at which the obstacle check is made (ends included)
-_N_THETA_CHECK = 201
-
-
-@dataclass(frozen=True, eq=False)
-class SegwayScenario:
-    """The Segway problem of Sec. V: one field per TOML section.
-
-    Cross-section checks in ``__post_init__``:
-
-    - ``grid`` contains the box ``X0`` (``grid.lo <= X0_lo`` and ``X0_hi <= grid.hi``);
-    - the obstacle does not cover ``X0``: the probability under the normalized ``phi_+``
-      that an initial state's pole tip lies in the disc (:meth:`x0_obstacle_probability`)
-      must not exceed ``X0_OBSTACLE_TOL = 1e-4``. (``X0``'s ``s`` range spans the whole path,
-      so any obstacle over the path meets *some* state of ``X0``; what matters is the mass.)
-      Likewise ``theta_max`` must exceed ``|theta|`` on ``X0``;
-    - ``s_des`` lies inside the grid.
+    Attributes
+    ----------
+    samples : int
+        Runs per controller, drawn from ``phi_+``.
+    seed : int
+        Seed of the draw.
+    dt, horizon : float
+        RK4 step and horizon (s).
+    chunk : int
+        Runs simulated at once.
+    clip_input : bool
+        Clip the applied input to the input box.
     """
 
-    model: ModelConfig
-    legacy: LegacyConfig
-    danger: DangerConfig
-    input: InputConfig
-    supply_config: SupplyConfig
-    grid_config: GridConfig
-    synthesis: SynthesisConfig
-    verify: VerifyConfig
+    samples: int = 10_000
+    seed: int = 12345
+    dt: float = 0.01
+    horizon: float = 10.0
+    chunk: int = 2_000
+    clip_input: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "samples", _int("verify.samples", self.samples, 1))
+        object.__setattr__(self, "seed", _int("verify.seed", self.seed, 0))
+        object.__setattr__(self, "dt", _num("verify.dt", self.dt, positive=True))
+        object.__setattr__(self, "horizon", _num("verify.horizon", self.horizon, positive=True))
+        object.__setattr__(self, "chunk", _int("verify.chunk", self.chunk, 1))
+        if not isinstance(self.clip_input, bool):
+            raise _fail("verify.clip_input", f"must be true or false, got {self.clip_input!r}")
+        if self.horizon / self.dt > 1e8:
+            raise _fail("verify.dt", f"gives {self.horizon / self.dt:.3g} steps per run "
+                        "(at most 1e8)")
+
+
+@dataclass(frozen=True)
+class _FallbackSynthesisSettings:
+    """The ``[synthesis]`` contract while :mod:`densafe.synthesis` lacks SynthesisSettings."""
+
+    density: str = "kde"
+    tol: float = 1e-3
+    eps: float | None = None
+    rho_max: float = 0.0
+    step: str = "auto"
+    alpha: float = 1.0
+    max_iter: int = 100
+    seed: int = 0
+    checkpoint_every: int = 10
+
+    def __post_init__(self) -> None:
+        if self.density not in ("kde", "adjoint", "characteristics"):
+            raise _fail("synthesis.density", f"must be kde, adjoint or characteristics, got "
+                        f"{self.density!r}")
+        if self.step not in ("auto", "fixed"):
+            raise _fail("synthesis.step", f"must be auto or fixed, got {self.step!r}")
+        _num("synthesis.tol", self.tol, positive=True)
+        if self.eps is not None:
+            _num("synthesis.eps", self.eps, positive=True)
+        if _num("synthesis.rho_max", self.rho_max) < 0:
+            raise _fail("synthesis.rho_max", f"must be non-negative, got {self.rho_max}")
+        _num("synthesis.alpha", self.alpha, positive=True)
+        _int("synthesis.max_iter", self.max_iter, 1)
+        _int("synthesis.seed", self.seed, 0)
+        _int("synthesis.checkpoint_every", self.checkpoint_every, 1)
+
+
+def synthesis_settings_class() -> type:
+    """``densafe.synthesis.SynthesisSettings`` when the core has it, else the same contract."""
+    from densafe import synthesis
+
+    cls = getattr(synthesis, "SynthesisSettings", None)
+    return cls if cls is not None else _FallbackSynthesisSettings
+
+
+def _density_function(method: str) -> Any:
+    from densafe.density import stationary
+
+    fn = {"kde": "density_kde", "adjoint": "density_adjoint",
+          "characteristics": "density_characteristics"}[method]
+    return getattr(stationary, fn)
+
+
+def density_option_names(method: str) -> tuple[str, ...]:
+    """The ``[density]`` keys the method takes (its keyword options, less those the
+    synthesis sets itself)."""
+    sig = inspect.signature(_density_function(method))
+    return tuple(n for n, p in sig.parameters.items()
+                 if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
+                 and n not in DENSITY_RESERVED)
+
+
+# ---------------------------------------------------------------------- the scenario
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated scenario: a system with its parameters and the settings of one run.
+
+    Build with :func:`load_scenario` or :func:`scenario_from_dict`.
+    """
+
+    system: System
+    params: Any
+    kappa: float
+    grid_lo: tuple[float, ...]
+    grid_hi: tuple[float, ...]
+    grid_shape: tuple[int, ...]
+    periodic: tuple[bool, ...]
+    supply_table: dict[str, Any]
+    synthesis: Any
+    density: dict[str, Any]
+    verify: VerifySettings
     source: str = field(default="<dict>", compare=False)
 
-    def __post_init__(self) -> None:
-        g, s = self.grid_config, self.supply_config
-        for k in range(N_STATES):
-            if g.lo[k] > s.X0_lo[k] or g.hi[k] < s.X0_hi[k]:
-                raise _fail(
-                    "grid", "lo" if g.lo[k] > s.X0_lo[k] else "hi",
-                    f"must contain X0 = [supply.X0_lo, supply.X0_hi]; axis {k}: grid "
-                    f"[{g.lo[k]}, {g.hi[k]}] vs X0 [{s.X0_lo[k]}, {s.X0_hi[k]}]",
-                )
-        if not g.lo[0] <= self.legacy.s_des <= g.hi[0]:
-            raise _fail(
-                "legacy", "s_des", f"must lie in the grid's s range, got {self.legacy.s_des}"
-            )
-        th_abs = max(abs(s.X0_lo[2]), abs(s.X0_hi[2]))
-        if self.danger.theta_max <= th_abs:
-            raise _fail(
-                "danger", "theta_max", f"must exceed |theta| on X0 ({th_abs}), got "
-                f"{self.danger.theta_max}",
-            )
-        prob = self.x0_obstacle_probability()
-        if prob > X0_OBSTACLE_TOL:
-            raise _fail(
-                "danger", "obstacle_center",
-                f"(with `danger.obstacle_radius`) puts the obstacle over X0: the pole tip "
-                f"starts inside it with probability {prob:.3g} under phi_+ "
-                f"(more than {X0_OBSTACLE_TOL:g})",
-            )
-
-    # ------------------------------------------------------------------ loading
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], source: str = "<dict>") -> SegwayScenario:
-        """Build from a parsed TOML document (``{section: {key: value}}``)."""
-        unknown = sorted(set(data) - set(_SECTIONS))
-        if unknown:
-            raise ValueError(
-                f"unknown section `[{unknown[0]}]` (allowed: {', '.join(_SECTIONS)})"
-            )
-        missing = [k for k in _SECTIONS if k not in data]
-        if missing:
-            raise ValueError(f"missing section `[{missing[0]}]`")
-        parts = {k: c.from_dict(data[k]) for k, c in _SECTIONS.items()}
-        return cls(
-            model=parts["model"], legacy=parts["legacy"], danger=parts["danger"],
-            input=parts["input"], supply_config=parts["supply"], grid_config=parts["grid"],
-            synthesis=parts["synthesis"], verify=parts["verify"], source=source,
-        )
-
-    def to_toml_dict(self) -> dict[str, dict[str, Any]]:
-        """The TOML document as nested dicts (round-trips through :meth:`from_dict`)."""
-        return {
-            "model": self.model.to_dict(), "legacy": self.legacy.to_dict(),
-            "danger": self.danger.to_dict(), "input": self.input.to_dict(),
-            "supply": self.supply_config.to_dict(), "grid": self.grid_config.to_dict(),
-            "synthesis": self.synthesis.to_dict(), "verify": self.verify.to_dict(),
-        }
-
-    def replace(self, **sections: Mapping[str, Any]) -> SegwayScenario:
-        """A copy with some keys changed, e.g. ``sc.replace(danger={"margin": 0.0})``."""
-        doc = self.to_toml_dict()
-        for name, upd in sections.items():
-            if name not in doc:
-                raise ValueError(f"unknown section `[{name}]`")
-            doc[name] = {**doc[name], **dict(upd)}
-        return SegwayScenario.from_dict(doc, source=self.source)
-
-    # ------------------------------------------------------------------ builders
-    @cached_property
-    def params(self) -> SegwayParams:
-        """Physical constants, pole included."""
-        m, d = self.model, self.danger
-        return SegwayParams(M=m.M, m=m.m, l=m.l, r=m.r, J_e=m.J_e, g=m.g, L=d.L, theta0=d.theta0)
-
-    @cached_property
-    def obstacle(self) -> Obstacle:
-        c = self.danger.obstacle_center
-        return Obstacle(center=(c[0], c[1]), radius=self.danger.obstacle_radius)
+    @property
+    def name(self) -> str:
+        return self.system.name
 
     def grid(self) -> Grid:
-        """The HJB grid of ``[grid]``."""
-        g = self.grid_config
-        return Grid(g.lo, g.hi, g.shape)
+        return Grid(self.grid_lo, self.grid_hi, self.grid_shape, periodic=list(self.periodic))
 
-    def dynamics(self) -> ControlAffine:
-        """Eq. (24) (``model.model`` selects the printed or the Lagrangian form)."""
-        return segway_dynamics(self.params, self.model.model)
+    def supply(self) -> TruncatedGaussian:
+        s = self.supply_table
+        return TruncatedGaussian(mean=s["mean"], cov=s["cov"], lo=s["lo"], hi=s["hi"],
+                                 intensity=s["intensity"])
 
-    @cached_property
-    def _legacy(self) -> LegacyController:
-        lg = self.legacy
-        return LegacyController.from_lqr(
-            np.diag(lg.Q), [[lg.R]], eta=lg.eta, s_des=lg.s_des, params=self.params,
-            model=self.model.model,
-        )
+    def problem(self) -> SafeControlProblem:
+        """The system's problem with this scenario's ``kappa``, supply and description."""
+        base = self.system.problem(self.params)
+        if not isinstance(base, SafeControlProblem):
+            raise ValueError(f"system {self.system.source}: problem(params) must return a "
+                             "SafeControlProblem")
+        return dataclasses.replace(base, kappa=self.kappa, supply=self.supply(),
+                                   parameters=self.to_dict())
 
-    def legacy_controller(self) -> LegacyController:
-        """The legacy controller ``u0`` of eq. (25), gains from the CARE."""
-        return self._legacy
+    def nominal(self) -> Any:
+        """The nominal controller ``u0``."""
+        return self.system.u0(self.params)
 
-    def cost(self) -> QuadraticCost:
-        """Eq. (26): ``C(x, u) = ||u - u0(x)||^2``."""
-        return QuadraticCost(R=np.eye(1), reference=self._legacy)
+    def density_options(self) -> dict[str, Any]:
+        return copy.deepcopy(self.density)
 
-    def input_box(self) -> tuple[Array, Array]:
-        """``(u_lo, u_hi)`` as arrays of shape (1,)."""
-        return as_input_box([self.input.u_lo], [self.input.u_hi])
-
-    def in_danger(self, x: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
-        """Membership of ``X_d`` (eq. 27) for states ``x`` of shape ``(4, *b)``."""
-        return in_danger(x, self.obstacle, self.danger.theta_max, margin=margin, params=self.params)
-
-    def danger_mask(self, grid: Grid | None = None) -> NDArray[np.bool_]:
-        """``X_d`` on the nodes of ``grid`` (default: :meth:`grid`), inflated by ``margin``.
-
-        Returns
-        -------
-        ndarray of bool, shape ``grid.shape``
-        """
-        g = self.grid() if grid is None else grid
-        if g.ndim != N_STATES:
-            raise ValueError(f"`grid` must be 4-D, got {g.ndim}-D")
-        return self.in_danger(g.points(), margin=self.danger.margin)
-
-    def supply(self) -> Any:
-        """``phi_+``: a :class:`densafe.supply.TruncatedGaussian` on ``X0``."""
-        from densafe.supply import TruncatedGaussian
-
-        s = self.supply_config
-        return TruncatedGaussian(
-            mean=s.mu, cov=np.diag(s.Sigma), lo=s.X0_lo, hi=s.X0_hi, intensity=s.nu
-        )
-
-    @property
-    def horizon(self) -> float:
-        """Horizon of the verification runs (s)."""
-        return self.synthesis.horizon
-
-    def x0_obstacle_probability(self) -> float:
-        """Probability under the normalized ``phi_+`` that an initial tip is in the obstacle.
-
-        See :func:`tip_in_obstacle_probability`.
-        """
-        return tip_in_obstacle_probability(self.supply_config, self.danger, self.params)
-
-    # ------------------------------------------------------------------ export
-    def to_json_dict(self) -> dict[str, Any]:
-        """Flat JSON-able summary (``Sigma`` is the covariance diagonal, ``K`` eq. 25's gains)."""
-        md, lg, d, s = self.model, self.legacy, self.danger, self.supply_config
-        sy = self.synthesis
-        return {
-            "model": md.model, "M": md.M, "m": md.m, "l": md.l, "r": md.r, "J_e": md.J_e,
-            "g": md.g, "L": d.L, "theta0": d.theta0, "obstacle_center": list(d.obstacle_center),
-            "obstacle_radius": d.obstacle_radius, "theta_max": d.theta_max, "margin": d.margin,
-            "s_des": lg.s_des, "K": self._legacy.K.tolist(), "Q": list(lg.Q), "R": lg.R,
-            "eta": lg.eta, "u_lo": self.input.u_lo, "u_hi": self.input.u_hi,
-            "X0_lo": list(s.X0_lo), "X0_hi": list(s.X0_hi), "mu": list(s.mu),
-            "Sigma": list(s.Sigma), "nu": s.nu, "kappa": sy.kappa, "horizon": sy.horizon,
-            "grid_lo": list(self.grid_config.lo), "grid_hi": list(self.grid_config.hi),
-            "grid_shape": list(self.grid_config.shape), "source": self.source,
-        }
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved scenario: every section and key, defaults filled in."""
+        sysd: dict[str, Any] = {}
+        if self.system.source.startswith("densafe.systems."):
+            sysd["name"] = self.system.name
+        else:
+            sysd["file"] = self.system.source
+        sysd["kappa"] = self.kappa
+        sysd["params"] = params_to_dict(self.params)
+        syn = {f.name: getattr(self.synthesis, f.name)
+               for f in dataclasses.fields(self.synthesis)}
+        return copy.deepcopy({
+            "system": sysd,
+            "grid": {"lo": list(self.grid_lo), "hi": list(self.grid_hi),
+                     "shape": list(self.grid_shape), "periodic": list(self.periodic)},
+            "supply": self.supply_table,
+            "synthesis": syn,
+            "density": self.density,
+            "verify": dataclasses.asdict(self.verify),
+        })
 
 
-def tip_in_obstacle_probability(
-    supply: SupplyConfig, danger: DangerConfig, params: SegwayParams
-) -> float:
-    """Probability under the normalized ``phi_+`` that an initial pole tip is in the obstacle.
-
-    The tip depends on ``(s, theta)`` only; at a fixed pitch the tips of all ``s`` lie on
-    a horizontal line that cuts the disc in a chord, i.e. an interval of ``s``. The
-    probability is the truncated-normal ``s`` mass of that interval, averaged over the
-    truncated-normal ``theta`` of ``X0`` (trapezoid rule, 201 pitches, ends included).
-    """
-    from scipy import stats
-
-    sc = supply
-    sd = np.sqrt(np.asarray(sc.Sigma))
-
-    def tn(k: int) -> Any:
-        a = (sc.X0_lo[k] - sc.mu[k]) / sd[k]
-        b = (sc.X0_hi[k] - sc.mu[k]) / sd[k]
-        return stats.truncnorm(a, b, loc=sc.mu[k], scale=sd[k])
-
-    th = np.linspace(sc.X0_lo[2], sc.X0_hi[2], _N_THETA_CHECK)
-    w = tn(2).pdf(th)
-    w = w / np.trapezoid(w, th)
-    z0 = pole_tip(np.stack([np.zeros_like(th), np.zeros_like(th), th, np.zeros_like(th)]), params)
-    cx, cy = danger.obstacle_center
-    h2 = danger.obstacle_radius**2 - (z0[1] - cy) ** 2
-    half = np.sqrt(np.maximum(h2, 0.0))
-    s1 = np.clip(cx - half - z0[0], sc.X0_lo[0], sc.X0_hi[0])
-    s2 = np.clip(cx + half - z0[0], sc.X0_lo[0], sc.X0_hi[0])
-    ps = tn(0)
-    mass = np.where(h2 > 0, ps.cdf(s2) - ps.cdf(s1), 0.0)
-    return float(np.trapezoid(w * mass, th))
+def _system_section(t: Any, base_dir: Path | None) -> tuple[System, Any, float | None]:
+    tab = _table("system", t, ("name", "file", "kappa", "params"))
+    name, file = tab.get("name"), tab.get("file")
+    if name is not None and not isinstance(name, str):
+        raise _fail("system.name", f"must be a string, got {name!r}")
+    if file is not None:
+        if not isinstance(file, str):
+            raise _fail("system.file", f"must be a path string, got {file!r}")
+        p = Path(file).expanduser()
+        if not p.is_absolute() and base_dir is not None:
+            p = base_dir / p
+        file = str(p)
+    if name is None and file is None:
+        raise ValueError("`[system]` needs `name` (a shipped system) or `file` (your module)")
+    if name is not None and file is not None:
+        raise ValueError("`[system]` takes `name` or `file`, not both")
+    system = load_system(name=name, file=file)
+    params_tab = tab.get("params", {})
+    if not isinstance(params_tab, Mapping):
+        raise ValueError(f"`[system.params]` must be a table, got {params_tab!r}")
+    params = system.params(params_tab)
+    kappa = None if tab.get("kappa") is None else _num("system.kappa", tab["kappa"],
+                                                        positive=True)
+    return system, params, kappa
 
 
-def default_scenario_path() -> Path:
-    """Path of the shipped ``segway.toml``."""
-    return Path(str(resources.files("densafe").joinpath("scenarios", "segway.toml")))
+def _grid_section(t: Any) -> tuple[tuple[float, ...], tuple[float, ...], tuple[int, ...],
+                                   tuple[bool, ...]]:
+    tab = _table("grid", t, ("lo", "hi", "shape", "periodic"))
+    for key in ("lo", "hi", "shape"):
+        if key not in tab:
+            raise ValueError(f"missing value `grid.{key}` in [grid]")
+    lo = _vec("grid.lo", tab["lo"])
+    n = len(lo)
+    hi = _vec("grid.hi", tab["hi"], n)
+    shp = tab["shape"]
+    if not isinstance(shp, list | tuple) or len(shp) != n:
+        raise _fail("grid.shape", f"must be a list of {n} integers, got {shp!r}")
+    shape = tuple(_int("grid.shape", s, 2) for s in shp)
+    per = tab.get("periodic", [False] * n)
+    if not isinstance(per, list | tuple) or len(per) != n or not all(
+            isinstance(p, bool) for p in per):
+        raise _fail("grid.periodic", f"must be a list of {n} booleans, got {per!r}")
+    for k in range(n):
+        if not lo[k] < hi[k]:
+            raise _fail("grid.lo", f"must be below `grid.hi` on every axis; axis {k}: "
+                        f"{lo[k]} >= {hi[k]}")
+        if per[k] and shape[k] < 3:
+            raise _fail("grid.shape", f"must be at least 3 on a periodic axis; axis {k}")
+    size = float(np.prod(np.asarray(shape, dtype=float)))
+    if size > 5e8:
+        raise _fail("grid.shape", f"gives {size:.3g} nodes; at most 5e8 are accepted")
+    return lo, hi, shape, tuple(per)
 
 
-def load_scenario(path: str | Path | None = None) -> SegwayScenario:
-    """Read and validate a Segway scenario TOML file.
+def _supply_section(t: Any, n: int) -> dict[str, Any]:
+    tab = _table("supply", t, ("mean", "cov", "lo", "hi", "intensity"))
+    for key in ("mean", "cov", "lo", "hi"):
+        if key not in tab:
+            raise ValueError(f"missing value `supply.{key}` in [supply]")
+    mean = _vec("supply.mean", tab["mean"], n)
+    lo = _vec("supply.lo", tab["lo"], n)
+    hi = _vec("supply.hi", tab["hi"], n)
+    cov_in = tab["cov"]
+    if isinstance(cov_in, list | tuple) and cov_in and all(
+            isinstance(r, list | tuple) for r in cov_in):
+        if len(cov_in) != n:
+            raise _fail("supply.cov", f"must be {n} numbers or an {n}x{n} matrix")
+        cov: Any = [list(_vec("supply.cov", r, n)) for r in cov_in]
+        C = np.asarray(cov)
+        if not np.allclose(C, C.T) or np.any(np.linalg.eigvalsh(0.5 * (C + C.T)) <= 0):
+            raise _fail("supply.cov", "must be symmetric positive definite")
+    else:
+        cov = list(_vec("supply.cov", cov_in, n))
+        if any(c <= 0 for c in cov):
+            raise _fail("supply.cov", f"(a diagonal) must be positive, got {cov}")
+    intensity = _num("supply.intensity", tab.get("intensity", 1.0), positive=True)
+    for k in range(n):
+        if not lo[k] < hi[k]:
+            raise _fail("supply.lo", f"must be below `supply.hi` on every axis; axis {k}")
+        if not lo[k] <= mean[k] <= hi[k]:
+            raise _fail("supply.mean", f"must lie in [supply.lo, supply.hi]; axis {k}: "
+                        f"{mean[k]} not in [{lo[k]}, {hi[k]}]")
+    out = {"mean": list(mean), "cov": cov, "lo": list(lo), "hi": list(hi),
+           "intensity": intensity}
+    try:
+        TruncatedGaussian(mean=mean, cov=cov, lo=lo, hi=hi, intensity=intensity)
+    except ValueError as err:
+        raise ValueError(f"`[supply]`: {err}") from err
+    return out
 
-    Parameters
-    ----------
-    path : str or Path, optional
-        The file; the shipped ``densafe/scenarios/segway.toml`` when None.
 
-    Returns
-    -------
-    SegwayScenario
+def _synthesis_section(t: Any) -> Any:
+    cls = synthesis_settings_class()
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    tab = _table("synthesis", t, names)
+    try:
+        return cls(**tab)
+    except (TypeError, ValueError) as err:
+        msg = str(err)
+        raise ValueError(msg if "synthesis." in msg else f"`[synthesis]`: {msg}") from err
+
+
+def _density_section(t: Any, method: str) -> dict[str, Any]:
+    return _table("density", t, density_option_names(method))
+
+
+def _verify_section(t: Any) -> VerifySettings:
+    names = [f.name for f in dataclasses.fields(VerifySettings)]
+    return VerifySettings(**_table("verify", t, names))
+
+
+def scenario_from_dict(doc: Mapping[str, Any], source: str = "<dict>",
+                       base_dir: Path | None = None) -> Scenario:
+    """Validate a resolved document (no ``base``) into a :class:`Scenario`.
 
     Raises
     ------
     ValueError
-        On unknown or missing keys and invalid values, naming ``section.key``.
+        Naming the section and key of the first problem found.
     """
-    if path is None:
-        text = resources.files("densafe").joinpath("scenarios", "segway.toml").read_text()
-        src = "densafe/scenarios/segway.toml"
-    else:
-        p = Path(path)
-        if not p.is_file():
-            raise ValueError(f"`path`: no such file {str(p)!r}")
-        text = p.read_text()
-        src = str(p)
+    if not isinstance(doc, Mapping):
+        raise ValueError(f"{source}: a scenario must be a table of sections")
+    unknown = sorted(set(doc) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"unknown section `[{unknown[0]}]` (allowed: {', '.join(TOP_KEYS)})")
+    for sec in ("system", "grid", "supply"):
+        if sec not in doc:
+            raise ValueError(f"missing section `[{sec}]`")
+    system, params, kappa = _system_section(doc["system"], base_dir)
+    lo, hi, shape, periodic = _grid_section(doc["grid"])
+    n = len(lo)
+    supply = _supply_section(doc["supply"], n)
+    synthesis = _synthesis_section(doc.get("synthesis", {}))
+    density = _density_section(doc.get("density", {}), synthesis.density)
+    verify = _verify_section(doc.get("verify", {}))
+    for k in range(n):
+        if not periodic[k] and (lo[k] > supply["lo"][k] or hi[k] < supply["hi"][k]):
+            raise _fail("grid.lo" if lo[k] > supply["lo"][k] else "grid.hi",
+                        f"must contain X0 = [supply.lo, supply.hi]; axis {k}: grid "
+                        f"[{lo[k]}, {hi[k]}] vs X0 [{supply['lo'][k]}, {supply['hi'][k]}]")
+    base = system.problem(params)
+    if not isinstance(base, SafeControlProblem):
+        raise ValueError(f"system {system.source}: problem(params) must return a "
+                         "SafeControlProblem")
+    if base.supply.ndim != n:
+        raise _fail("grid.lo", f"has {n} axes but system {system.name!r} has "
+                    f"{base.supply.ndim} states")
+    sc = Scenario(system=system, params=params, kappa=base.kappa if kappa is None else kappa,
+                  grid_lo=lo, grid_hi=hi, grid_shape=shape, periodic=periodic,
+                  supply_table=supply, synthesis=synthesis, density=density, verify=verify,
+                  source=source)
+    system.check(params, sc.supply(), sc.grid())
+    return sc
+
+
+# ---------------------------------------------------------------------- files
+def list_scenarios() -> list[str]:
+    """Names of the shipped scenarios (``densafe/scenarios/*.toml``)."""
+    root = resources.files("densafe").joinpath("scenarios")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def scenario_path(name: str) -> Path:
+    """Path of a shipped scenario."""
+    if name not in list_scenarios():
+        raise ValueError(f"unknown scenario {name!r} (shipped: {', '.join(list_scenarios())})")
+    return Path(str(resources.files("densafe").joinpath("scenarios", f"{name}.toml")))
+
+
+def _read(path: Path) -> dict[str, Any]:
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"`path`: {src} is not valid TOML: {err}") from err
-    return SegwayScenario.from_dict(doc, source=src)
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start})") from err
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read: {err.strerror}") from err
+    try:
+        if path.suffix == ".json":
+            doc = json.loads(text)
+        else:
+            doc = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid {path.suffix[1:].upper() or 'TOML'}: {err}") \
+            from err
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: a scenario must be a table of sections")
+    return doc
+
+
+def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep merge: tables merge key by key, anything else in ``over`` replaces ``base``."""
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _resolve(doc: Mapping[str, Any], seen: tuple[str, ...] = ()) -> dict[str, Any]:
+    unknown = sorted(set(doc) - set(TOP_KEYS))
+    if unknown:
+        raise ValueError(f"unknown section `[{unknown[0]}]` (allowed: {', '.join(TOP_KEYS)})")
+    if "base" not in doc:
+        return dict(doc)
+    name = doc["base"]
+    if not isinstance(name, str):
+        raise _fail("base", f"must be the name of a shipped scenario, got {name!r}")
+    if name in seen:
+        raise _fail("base", f"forms a cycle: {' -> '.join(seen + (name,))}")
+    base = _resolve(_read(scenario_path(name)), seen + (name,))
+    over = {k: v for k, v in doc.items() if k != "base"}
+    s_over, s_base = over.get("system"), base.get("system")
+    if isinstance(s_over, Mapping) and isinstance(s_base, Mapping):
+        same = all(s_over.get(k, s_base.get(k)) == s_base.get(k) for k in ("name", "file"))
+        if not same:  # another system: the base's parameters do not apply
+            base["system"] = {}
+    return merge(base, over)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"section.key=value"`` as (key path, value); the value is read as a TOML value
+    (``3``, ``1e-3``, ``[1, 2]``, ``true``, ``"kde"``) or else taken as a bare string."""
+    if "=" not in text:
+        raise ValueError(f"`--set {text}`: expected section.key=value")
+    key, val = text.split("=", 1)
+    path = [p.strip() for p in key.strip().split(".")]
+    if len(path) < 2 or not all(path):
+        raise ValueError(f"`--set {text}`: the key must be section.key, got {key.strip()!r}")
+    if path[0] not in SECTIONS:
+        raise ValueError(f"`--set {text}`: unknown section `{path[0]}` "
+                         f"(allowed: {', '.join(SECTIONS)})")
+    try:
+        value = tomllib.loads(f"v = {val.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = val.strip()
+    return path, value
+
+
+def _apply(doc: dict[str, Any], path: list[str], value: Any) -> None:
+    t = doc
+    for p in path[:-1]:
+        nxt = t.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ValueError(f"`--set {'.'.join(path)}`: `{p}` is not a table")
+        t = nxt
+    t[path[-1]] = value
+
+
+def load_scenario(spec: str | Path, overrides: Sequence[str] = ()) -> Scenario:
+    """Read a scenario: a shipped name (see :func:`list_scenarios`), a TOML file, or a
+    resolved ``scenario.json``; then apply ``--set`` style ``overrides``.
+
+    Raises
+    ------
+    ValueError
+        Unknown name or file, unreadable or invalid file (naming it), unknown keys and
+        invalid values (naming ``section.key``).
+    """
+    s = str(spec)
+    if s in list_scenarios() and not Path(s).is_file():
+        path = scenario_path(s)
+    else:
+        path = Path(s).expanduser()
+        if not path.is_file():
+            raise ValueError(f"scenario {s!r}: neither a shipped name "
+                             f"({', '.join(list_scenarios())}) nor a file")
+    doc = _resolve(_read(path))
+    for o in overrides:
+        key, value = parse_override(o)
+        _apply(doc, key, value)
+    return scenario_from_dict(doc, source=str(path), base_dir=path.resolve().parent)

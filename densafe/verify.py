@@ -1,17 +1,24 @@
-"""Closed-loop Monte Carlo safety check of Segway controllers (Sec. V).
+"""Closed-loop Monte Carlo safety check of controllers, for any problem.
 
-Initial states are drawn from ``phi_+``; each run is integrated with fixed-step RK4
-(``dt <= 1 ms``) over the scenario's horizon, and the danger set of eq. (27) is judged on
-the continuous state after *every* step (and at ``t = 0``), without the grid margin.
+Initial states are drawn from the supply ``phi_+``; every run is integrated with fixed-step
+RK4 over a horizon, and the danger set is judged on the continuous state at ``t = 0`` and
+after *every* step, with the exact danger test (no grid margin). Periodic axes of the grid
+wrap after every step. Only per-run summaries are kept (streaming: memory is
+``O(samples)``, never ``O(samples * steps)``).
 
-Two controllers have a compiled hot loop (numba, parallel over runs): a 4-D
-:class:`~densafe.policy.GridPolicy` (multilinear, clamped, as ``Grid.interpolate``) and the
-:class:`~densafe.systems.segway.LegacyController`. Any other callable ``u(x)`` (state-first,
-``(4, N) -> (1, N)``) is simulated with :func:`densafe.density.rollout.rollout` in time
-windows. Only per-run summaries are kept, so memory is ``O(samples)``.
+Two engines:
 
-The applied input is clipped to the scenario's box ``[u_lo, u_hi]`` (actuator limits)
-unless ``clip_input=False``.
+- ``"vectorized"``: numpy RK4 over a chunk of runs at once, the controller called on the
+  whole chunk at each stage. Works for any dynamics, cost and controller.
+- ``"compiled"``: a numba loop over runs, for systems that give a :class:`CompiledSystem`
+  (right-hand side, nominal controller and signed distance as ``@njit`` functions); the
+  controller is a :class:`~densafe.policy.GridPolicy` (through
+  :func:`densafe.grid.interp_point`) or the nominal controller itself.
+
+Per controller the report gives the unsafe count and its Clopper-Pearson bound, the
+clearance (the per-run smallest signed distance: median and worst), the goal fraction,
+the mean discounted cost ``int_0^T e^{-kappa t} C(x, u) dt`` and the runs that left the
+grid's box.
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numba
@@ -27,19 +34,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
+from densafe.grid import Grid, interp_point
 from densafe.policy import GridPolicy
-from densafe.scenario import SegwayScenario
-from densafe.systems.segway import LegacyController, _rhs_point, obstacle_signed_distance
+from densafe.problem import QuadraticCost, SafeControlProblem
 
-__all__ = ["ControllerReport", "VerificationReport", "verify", "clopper_pearson", "simulate"]
+__all__ = ["CompiledSystem", "ControllerReport", "RunSummary", "VerificationReport",
+           "clopper_pearson", "simulate", "trajectories", "verify"]
 
 Array = NDArray[np.float64]
-PERCENTILES = (0.1, 1.0, 5.0, 25.0, 50.0, 75.0, 95.0)
-REACH_TOL = 0.1  # m, "ending within 0.1 m of s_des"
-
-# per-run summary columns
-_DMIN, _THMAX, _COST, _S, _V, _TH, _THD, _TUNSAFE, _OBS, _TILT, _BAD, _START = range(12)
-_NCOL = 12
+MAX_STEPS = 10**8  # per run: a horizon / dt beyond this is refused, not attempted
+ENGINES = ("auto", "compiled", "vectorized")
 
 
 def clopper_pearson(
@@ -74,34 +78,87 @@ def clopper_pearson(
 
 
 @dataclass(frozen=True)
+class CompiledSystem:
+    """A system's compiled parts for the ``"compiled"`` engine (all ``@numba.njit``).
+
+    Attributes
+    ----------
+    rhs : njit function
+        ``rhs(x, u, p, out)``: ``dx/dt`` of state ``x`` (n,) under input ``u`` (m,) into
+        ``out`` (n,).
+    nominal : njit function
+        ``nominal(x, p, out)``: the nominal input ``u0(x)`` into ``out`` (m,).
+    distance : njit function
+        ``distance(x, p) -> float``: signed distance to the danger set, negative inside.
+    p : ndarray, shape (k,)
+        The parameter vector the three functions take.
+    """
+
+    rhs: Any
+    nominal: Any
+    distance: Any
+    p: Array
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """Per-run results of :func:`simulate` (N runs, n states).
+
+    Attributes
+    ----------
+    clearance : ndarray, shape (N,)
+        Smallest signed distance to ``X_d`` over the run (NaN without a distance).
+    unsafe, start_unsafe, left_grid, diverged, goal : ndarray of bool, shape (N,)
+        Entered ``X_d`` (or diverged); was in it at ``t = 0``; left the grid's box on a
+        bounded axis; became non-finite; met the goal test.
+    t_unsafe : ndarray, shape (N,)
+        First time in ``X_d`` (-1 if never).
+    cost : ndarray, shape (N,)
+        Discounted cost ``int_0^T e^{-kappa t} C(x, u) dt`` (left Riemann sum).
+    final : ndarray, shape (n, N)
+        The state at the horizon (at divergence for diverged runs).
+    """
+
+    clearance: Array
+    unsafe: NDArray[np.bool_]
+    start_unsafe: NDArray[np.bool_]
+    left_grid: NDArray[np.bool_]
+    diverged: NDArray[np.bool_]
+    goal: NDArray[np.bool_]
+    t_unsafe: Array
+    cost: Array
+    final: Array
+
+    @staticmethod
+    def concatenate(parts: list[RunSummary]) -> RunSummary:
+        return RunSummary(**{
+            f: np.concatenate([getattr(p, f) for p in parts], axis=-1)
+            for f in RunSummary.__dataclass_fields__
+        })
+
+
+@dataclass(frozen=True)
 class ControllerReport:
     """Monte Carlo statistics of one controller.
 
     Attributes
     ----------
     n_runs, n_unsafe : int
-        Runs, and runs that entered ``X_d`` (tip in the obstacle or ``|theta| > theta_max``).
+        Runs, and runs that entered ``X_d`` (or diverged).
     frac_unsafe, unsafe_upper95 : float
         ``n_unsafe / n_runs`` and its one-sided 95% Clopper-Pearson upper bound.
-    n_obstacle, n_tilt : int
-        Runs whose tip entered the obstacle; runs that exceeded ``theta_max``.
-    n_start_unsafe : int
-        Runs already in ``X_d`` at ``t = 0`` (unsafe for every controller).
-    n_diverged : int
-        Runs whose state became non-finite (counted unsafe).
+    n_start_unsafe, n_diverged, n_left_grid : int
+        Runs in ``X_d`` at ``t = 0``; runs whose state became non-finite; runs that left
+        the grid's box (where the policy table is only extrapolated).
+    clearance_median, clearance_worst : float or None
+        Median and minimum over runs of the per-run smallest signed distance to ``X_d``
+        (None without a signed distance).
+    goal_fraction : float or None
+        Runs that met the goal test (None without one).
     mean_cost, cost_sem : float
-        Mean discounted cost ``int e^{-kappa t} ||u - u0(x)||^2 dt`` (eq. 26) over the horizon,
-        and its standard error.
-    closest_approach : float
-        Smallest signed tip-obstacle distance over all runs and times (m, negative inside).
-    closest_percentiles : dict
-        Percentiles (keys ``"p0.1"``, ...) of the per-run smallest signed distance.
-    frac_reached : float
-        Runs ending within 0.1 m of ``s_des``.
-    max_abs_theta : float
-        Largest ``|theta|`` over all runs.
-    final_error_percentiles : dict
-        Percentiles of ``|s(T) - s_des|``.
+        Mean discounted cost and its standard error.
+    engine : str
+    wall_s : float
     """
 
     name: str
@@ -109,17 +166,15 @@ class ControllerReport:
     n_unsafe: int
     frac_unsafe: float
     unsafe_upper95: float
-    n_obstacle: int
-    n_tilt: int
     n_start_unsafe: int
     n_diverged: int
+    n_left_grid: int
+    clearance_median: float | None
+    clearance_worst: float | None
+    goal_fraction: float | None
     mean_cost: float
     cost_sem: float
-    closest_approach: float
-    closest_percentiles: dict[str, float]
-    frac_reached: float
-    max_abs_theta: float
-    final_error_percentiles: dict[str, float]
+    engine: str
     wall_s: float
 
     def to_dict(self) -> dict[str, Any]:
@@ -128,16 +183,7 @@ class ControllerReport:
 
 @dataclass(frozen=True)
 class VerificationReport:
-    """Result of :func:`verify`: one :class:`ControllerReport` per controller.
-
-    Attributes
-    ----------
-    controllers : dict of str to ControllerReport
-    samples, seed : int
-    dt, horizon, kappa : float
-    model : str
-    clip_input : bool
-    """
+    """Result of :func:`verify`: one :class:`ControllerReport` per controller."""
 
     controllers: dict[str, ControllerReport]
     samples: int
@@ -145,9 +191,7 @@ class VerificationReport:
     dt: float
     horizon: float
     kappa: float
-    model: str
     clip_input: bool
-    scenario: dict[str, Any] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> ControllerReport:
         return self.controllers[name]
@@ -156,419 +200,550 @@ class VerificationReport:
         """JSON-able nested dict."""
         return {
             "samples": self.samples, "seed": self.seed, "dt": self.dt, "horizon": self.horizon,
-            "kappa": self.kappa, "model": self.model, "clip_input": self.clip_input,
-            "scenario": self.scenario,
+            "kappa": self.kappa, "clip_input": self.clip_input,
             "controllers": {k: v.to_dict() for k, v in self.controllers.items()},
         }
 
 
-# ---------------------------------------------------------------------- compiled loop
-@numba.njit(cache=True, inline="always")
-def _interp1(table, s, v, th, thd, lo, dx, shape, strides):  # type: ignore[no-untyped-def]
-    # multilinear interpolation of a 4-D table at one point, clamped (as Grid.interpolate)
-    x = (s, v, th, thd)
-    base = 0
-    f0 = 0.0
-    f1 = 0.0
-    f2 = 0.0
-    f3 = 0.0
-    for k in range(4):
-        t = (x[k] - lo[k]) / dx[k]
-        if t < 0.0:
-            t = 0.0
-        top = shape[k] - 1
-        if t >= top:
-            t = float(top)
-        i = int(t)
-        if i >= top:
-            i = top - 1
-        fr = t - i
-        if k == 0:
-            f0 = fr
-        elif k == 1:
-            f1 = fr
-        elif k == 2:
-            f2 = fr
-        else:
-            f3 = fr
-        base += i * strides[k]
-    # lerp along axis 3, then 2, 1, 0 (15 lerps)
-    s0, s1, s2, s3 = strides[0], strides[1], strides[2], strides[3]
-    acc0 = 0.0
-    for a0 in range(2):
-        acc1 = 0.0
-        for a1 in range(2):
-            acc2 = 0.0
-            for a2 in range(2):
-                o = base + a0 * s0 + a1 * s1 + a2 * s2
-                val = table[o] + f3 * (table[o + s3] - table[o])
-                acc2 = val if a2 == 0 else acc2 + f2 * (val - acc2)
-            acc1 = acc2 if a1 == 0 else acc1 + f1 * (acc2 - acc1)
-        acc0 = acc1 if a0 == 0 else acc0 + f0 * (acc1 - acc0)
-    out = acc0
-    return out
-
-
-@numba.njit(cache=True, inline="always")
-def _legacy(s, v, th, thd, K, eta, s_des):  # type: ignore[no-untyped-def]
-    e = s - s_des  # eq. (25)
-    if e > eta:
-        e = eta
-    elif e < -eta:
-        e = -eta
-    return K[0] * e + K[1] * v + K[2] * th + K[3] * thd
-
-
-@numba.njit(cache=True, inline="always")
-def _control(s, v, th, thd, use_grid, table, lo, dx, shape, strides, K, eta, s_des,  # type: ignore[no-untyped-def]
-             clip, u_lo, u_hi):
+# ---------------------------------------------------------------------- compiled engine
+@numba.njit(cache=True)
+def _control(nominal, p, x, use_grid, table, lo, dx, shape, strides, periodic, clip,  # type: ignore[no-untyped-def]
+             u_lo, u_hi, u2, u):
     if use_grid:
-        u = _interp1(table, s, v, th, thd, lo, dx, shape, strides)
+        interp_point(table, x, lo, dx, shape, strides, periodic, u2, 0)
+        for j in range(u.shape[0]):
+            u[j] = u2[j, 0]
     else:
-        u = _legacy(s, v, th, thd, K, eta, s_des)
+        nominal(x, p, u)
     if clip:
-        if u < u_lo:
-            u = u_lo
-        elif u > u_hi:
-            u = u_hi
-    return u
+        for j in range(u.shape[0]):
+            if u[j] < u_lo[j]:
+                u[j] = u_lo[j]
+            elif u[j] > u_hi[j]:
+                u[j] = u_hi[j]
 
 
-@numba.njit(cache=True, inline="always")
-def _tip_distance(s, th, L, th0, r, cx, cy, R):  # type: ignore[no-untyped-def]
-    zx = s + L * np.sin(th + th0) + r * np.cos(th)  # eq. (27)
-    zy = r + L * np.cos(th + th0) - r * np.sin(th)
-    return math.hypot(zx - cx, zy - cy) - R
-
-
-@numba.njit(cache=True, parallel=True)
-def _verify_kernel(x0, dt, n_steps, pr, lag, use_grid, table, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
-                   K, eta, s_des, clip, u_lo, u_hi, geom, theta_max, kappa, out):
-    M, m, l, r, J_e, g = pr[0], pr[1], pr[2], pr[3], pr[4], pr[5]
-    L, th0, cx, cy, R = geom[0], geom[1], geom[2], geom[3], geom[4]
-    h = dt
+@numba.njit(cache=True)
+def _mc_kernel(rhs, nominal, distance, p, x0, dt, n_steps, use_grid, table, lo, dx, shape,  # type: ignore[no-untyped-def]
+               strides, periodic, blo, bhi, clip, u_lo, u_hi, R, kappa,
+               clear, cost, flags, t_unsafe, final):
+    n = x0.shape[0]
+    m = u_lo.shape[0]
     decay = math.exp(-kappa * dt)
-    for i in numba.prange(x0.shape[1]):
-        s, v, th, thd = x0[0, i], x0[1, i], x0[2, i], x0[3, i]
-        dmin = _tip_distance(s, th, L, th0, r, cx, cy, R)
-        thmax = abs(th)
-        obs = dmin < 0.0
-        tilt = thmax > theta_max
-        start = obs or tilt
-        t_unsafe = 0.0 if start else -1.0
+    x = np.empty(n)
+    xs = np.empty(n)
+    k1 = np.empty(n)
+    k2 = np.empty(n)
+    k3 = np.empty(n)
+    k4 = np.empty(n)
+    u = np.empty(m)
+    u0 = np.empty(m)
+    u2 = np.empty((m, 1))
+    for i in range(x0.shape[1]):
+        for a in range(n):
+            x[a] = x0[a, i]
+        d = distance(x, p)
+        dmin = d
+        unsafe = d < 0.0
+        flags[i, 1] = 1 if unsafe else 0
+        tu = 0.0 if unsafe else -1.0
+        left = False
         bad = False
-        cost = 0.0
+        c = 0.0
         w = 1.0
         for k in range(n_steps):
-            u1 = _control(s, v, th, thd, use_grid, table, lo, dx, shape, strides, K, eta,
-                          s_des, clip, u_lo, u_hi)
-            # running cost of eq. (26), left Riemann sum, e^{-kappa t} weight
-            du = u1 - _legacy(s, v, th, thd, K, eta, s_des)
-            cost += w * du * du * h
+            _control(nominal, p, x, use_grid, table, lo, dx, shape, strides, periodic, clip,
+                     u_lo, u_hi, u2, u)
+            nominal(x, p, u0)
+            q = 0.0  # eq. (26): (u - u0)^T R (u - u0)
+            for a in range(m):
+                for b in range(m):
+                    q += (u[a] - u0[a]) * R[a, b] * (u[b] - u0[b])
+            c += w * q * dt
             w *= decay
-            a0, a1, a2, a3 = _rhs_point(s, v, th, thd, u1, M, m, l, r, J_e, g, lag)
-            hh = 0.5 * h
-            s2, v2, t2, w2 = s + hh * a0, v + hh * a1, th + hh * a2, thd + hh * a3
-            u2 = _control(s2, v2, t2, w2, use_grid, table, lo, dx, shape, strides, K, eta,
-                          s_des, clip, u_lo, u_hi)
-            b0, b1, b2, b3 = _rhs_point(s2, v2, t2, w2, u2, M, m, l, r, J_e, g, lag)
-            s3, v3, t3, w3 = s + hh * b0, v + hh * b1, th + hh * b2, thd + hh * b3
-            u3 = _control(s3, v3, t3, w3, use_grid, table, lo, dx, shape, strides, K, eta,
-                          s_des, clip, u_lo, u_hi)
-            c0, c1, c2, c3 = _rhs_point(s3, v3, t3, w3, u3, M, m, l, r, J_e, g, lag)
-            s4, v4, t4, w4 = s + h * c0, v + h * c1, th + h * c2, thd + h * c3
-            u4 = _control(s4, v4, t4, w4, use_grid, table, lo, dx, shape, strides, K, eta,
-                          s_des, clip, u_lo, u_hi)
-            d0, d1, d2, d3 = _rhs_point(s4, v4, t4, w4, u4, M, m, l, r, J_e, g, lag)
-            s += h / 6.0 * (a0 + 2.0 * (b0 + c0) + d0)
-            v += h / 6.0 * (a1 + 2.0 * (b1 + c1) + d1)
-            th += h / 6.0 * (a2 + 2.0 * (b2 + c2) + d2)
-            thd += h / 6.0 * (a3 + 2.0 * (b3 + c3) + d3)
-            if not (math.isfinite(s) and math.isfinite(v) and math.isfinite(th)
-                    and math.isfinite(thd)):
+            rhs(x, u, p, k1)
+            for a in range(n):
+                xs[a] = x[a] + 0.5 * dt * k1[a]
+            _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
+                     u_lo, u_hi, u2, u)
+            rhs(xs, u, p, k2)
+            for a in range(n):
+                xs[a] = x[a] + 0.5 * dt * k2[a]
+            _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
+                     u_lo, u_hi, u2, u)
+            rhs(xs, u, p, k3)
+            for a in range(n):
+                xs[a] = x[a] + dt * k3[a]
+            _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
+                     u_lo, u_hi, u2, u)
+            rhs(xs, u, p, k4)
+            finite = True
+            for a in range(n):
+                v = x[a] + dt / 6.0 * (k1[a] + 2.0 * (k2[a] + k3[a]) + k4[a])
+                if not math.isfinite(v):
+                    finite = False
+                if periodic[a] and math.isfinite(v):
+                    L = bhi[a] - blo[a]
+                    y = (v - blo[a]) - L * math.floor((v - blo[a]) / L)
+                    if y >= L:
+                        y = 0.0
+                    v = blo[a] + y
+                elif v < blo[a] or v > bhi[a]:
+                    left = True
+                xs[a] = v
+            if not finite:
                 bad = True
-                if t_unsafe < 0.0:
-                    t_unsafe = (k + 1) * h
+                if tu < 0.0:
+                    tu = (k + 1) * dt
                 break
-            d = _tip_distance(s, th, L, th0, r, cx, cy, R)
+            for a in range(n):
+                x[a] = xs[a]
+            d = distance(x, p)
             if d < dmin:
                 dmin = d
-            a = abs(th)
-            if a > thmax:
-                thmax = a
-            if d < 0.0:
-                obs = True
-            if a > theta_max:
-                tilt = True
-            if (d < 0.0 or a > theta_max) and t_unsafe < 0.0:
-                t_unsafe = (k + 1) * h
-        out[i, 0] = dmin
-        out[i, 1] = thmax
-        out[i, 2] = cost
-        out[i, 3] = s
-        out[i, 4] = v
-        out[i, 5] = th
-        out[i, 6] = thd
-        out[i, 7] = t_unsafe
-        out[i, 8] = 1.0 if obs else 0.0
-        out[i, 9] = 1.0 if tilt else 0.0
-        out[i, 10] = 1.0 if bad else 0.0
-        out[i, 11] = 1.0 if start else 0.0
+            if d < 0.0 and tu < 0.0:
+                tu = (k + 1) * dt
+        clear[i] = dmin
+        cost[i] = c
+        flags[i, 0] = 1 if (tu >= 0.0 or bad) else 0
+        flags[i, 2] = 1 if left else 0
+        flags[i, 3] = 1 if bad else 0
+        t_unsafe[i] = tu
+        for a in range(n):
+            final[a, i] = x[a]
+
+
+# ---------------------------------------------------------------------- vectorized engine
+def _rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
+    a = f(x)
+    b = f(x + (0.5 * h) * a)
+    c = f(x + (0.5 * h) * b)
+    d = f(x + h * c)
+    return x + (h / 6.0) * (a + 2.0 * (b + c) + d)
+
+
+def _wrap(x: Array, grid: Grid | None) -> Array:
+    if grid is None or not grid.any_periodic:
+        return x
+    return grid.wrap(x)
+
+
+def _outside(x: Array, grid: Grid | None) -> NDArray[np.bool_]:
+    if grid is None:
+        return np.zeros(x.shape[1], dtype=bool)
+    fin = np.all(np.isfinite(x), axis=0)
+    return np.asarray(fin & ~grid.contains(np.where(np.isfinite(x), x, 0.0)))
+
+
+class _Judge:
+    """Danger, distance and goal tests of a run, vectorized over runs."""
+
+    def __init__(self, danger: Callable[[Array], Any] | None,
+                 distance: Callable[[Array], Any] | None,
+                 goal: Callable[[Array], Any] | None, goal_mode: str) -> None:
+        if danger is None and distance is None:
+            raise ValueError("`danger` or `distance` is needed to judge safety")
+        if goal_mode not in ("final", "ever"):
+            raise ValueError(f"`goal_mode` must be 'final' or 'ever', got {goal_mode!r}")
+        self.danger, self.distance, self.goal, self.goal_mode = danger, distance, goal, goal_mode
+
+    def judge(self, x: Array) -> tuple[Array, NDArray[np.bool_]]:
+        """(signed distance or NaN, in X_d) of states (n, N)."""
+        d = (np.full(x.shape[1], np.nan) if self.distance is None
+             else np.asarray(self.distance(x), dtype=float).reshape(x.shape[1]))
+        if self.danger is not None:
+            bad = np.asarray(self.danger(x), dtype=bool).reshape(x.shape[1])
+        else:
+            bad = d < 0
+        return d, bad
+
+    def at_goal(self, x: Array) -> NDArray[np.bool_]:
+        if self.goal is None:
+            return np.zeros(x.shape[1], dtype=bool)
+        return np.asarray(self.goal(x), dtype=bool).reshape(x.shape[1])
+
+
+def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array], x0: Array,
+                dt: float, n_steps: int, grid: Grid | None, judge: _Judge,
+                clip: bool) -> RunSummary:
+    m = problem.u_lo.size
+    lo, hi = problem.u_lo[:, None], problem.u_hi[:, None]
+
+    def pol(x: Array) -> Array:
+        u = np.asarray(controller(x), dtype=float).reshape(m, x.shape[1])
+        return np.clip(u, lo, hi) if clip else u
+
+    def f(x: Array) -> Array:
+        return np.asarray(problem.dynamics(x, pol(x)), dtype=float)
+
+    N = x0.shape[1]
+    x = _wrap(np.array(x0, dtype=float), grid)
+    d, bad = judge.judge(x)
+    clear = d.copy()
+    start = bad.copy()
+    t_un = np.where(bad, 0.0, -1.0)
+    left = _outside(x, grid)
+    div = np.zeros(N, dtype=bool)
+    goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
+    cost = np.zeros(N)
+    decay = math.exp(-problem.kappa * dt)
+    w = 1.0
+    alive = np.ones(N, dtype=bool)
+    for k in range(n_steps):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        xa = x[:, idx]
+        ua = pol(xa)
+        cost[idx] += w * np.asarray(problem.cost(xa, ua), dtype=float).reshape(-1) * dt
+        w *= decay
+        with np.errstate(all="ignore"):
+            xn = _rk4_step(f, xa, dt)
+        fin = np.all(np.isfinite(xn), axis=0)
+        if not fin.all():
+            dead = idx[~fin]
+            div[dead] = True
+            t_un[dead] = np.where(t_un[dead] < 0, (k + 1) * dt, t_un[dead])
+            alive[dead] = False
+            idx, xn = idx[fin], xn[:, fin]
+        xn = _wrap(xn, grid)
+        x[:, idx] = xn
+        d, bad = judge.judge(xn)
+        clear[idx] = np.fmin(clear[idx], d)
+        new = bad & (t_un[idx] < 0)
+        t_un[idx[new]] = (k + 1) * dt
+        left[idx] |= _outside(xn, grid)
+        if judge.goal_mode == "ever":
+            goal[idx] |= judge.at_goal(xn)
+    if judge.goal_mode == "final":
+        goal = judge.at_goal(x) & ~div
+    return RunSummary(clearance=clear, unsafe=(t_un >= 0) | div, start_unsafe=start,
+                      left_grid=left, diverged=div, goal=goal, t_unsafe=t_un, cost=cost,
+                      final=x)
 
 
 # ---------------------------------------------------------------------- drivers
-def _check_dt_horizon(dt: float, horizon: float) -> int:
-    if not (np.isfinite(dt) and 0 < dt <= 1e-3):
-        raise ValueError(f"`dt` must be in (0, 1e-3] s, got {dt!r}")
-    if not (np.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"`horizon` must be positive, got {horizon!r}")
-    return int(round(horizon / dt))
+def _steps(dt: float, horizon: float) -> int:
+    if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"`dt` must be positive and finite, got {dt!r}")
+    if not (isinstance(horizon, int | float) and math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"`horizon` must be positive and finite, got {horizon!r}")
+    n = int(round(horizon / dt))
+    if n < 1:
+        raise ValueError(f"`horizon` ({horizon}) must be at least one step `dt` ({dt})")
+    if n > MAX_STEPS:
+        raise ValueError(f"`horizon` / `dt` = {n} steps per run is more than {MAX_STEPS}")
+    return n
 
 
-def _compiled(
-    scenario: SegwayScenario, controller: Any, x0: Array, dt: float, n_steps: int, clip: bool
-) -> Array:
-    leg = scenario.legacy_controller()
-    lag = scenario.model.model == "lagrangian"
-    d = scenario.danger
-    geom = np.array([d.L, d.theta0, *d.obstacle_center, d.obstacle_radius])
+def _compiled_ok(problem: SafeControlProblem, controller: Any, compiled: CompiledSystem | None,
+                 nominal: Any, n: int) -> bool:
+    if compiled is None:
+        return False
+    cost = problem.cost
+    if not (isinstance(cost, QuadraticCost) and cost.state_cost is None):
+        return False
+    if controller is nominal:
+        return True
+    return (isinstance(controller, GridPolicy) and controller.grid.ndim == n
+            and controller.n_inputs == problem.u_lo.size)
+
+
+def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: CompiledSystem,
+                  x0: Array, dt: float, n_steps: int, grid: Grid | None, clip: bool,
+                  goal: _Judge) -> RunSummary:
+    n, N = x0.shape
+    m = problem.u_lo.size
+    box = grid if grid is not None else (controller.grid if isinstance(controller, GridPolicy)
+                                         else None)
     if isinstance(controller, GridPolicy):
-        gr = controller.grid
-        table = np.ascontiguousarray(controller.table[0].reshape(-1))
-        lo, dx = np.asarray(gr.lo, float), np.asarray(gr.spacing, float)
-        shape = np.asarray(gr.shape, dtype=np.int64)
-        strides = np.asarray(gr.strides, dtype=np.int64)
+        g = controller.grid
+        table = np.ascontiguousarray(controller.table.reshape(m, -1))
+        lo, dx, shape, strides, periodic = g.kernel_constants()
         use_grid = True
     else:
-        table = np.zeros(1)
-        lo = dx = np.ones(4)
-        shape = strides = np.ones(4, dtype=np.int64)
+        table = np.zeros((m, 1))
+        lo, dx = np.zeros(n), np.ones(n)
+        shape = strides = np.ones(n, dtype=np.int64)
+        periodic = np.zeros(n, dtype=np.bool_) if box is None else \
+            np.asarray(box.periodic, dtype=np.bool_)
         use_grid = False
-    K = controller.K if isinstance(controller, LegacyController) else leg.K
-    eta = controller.eta if isinstance(controller, LegacyController) else leg.eta
-    s_ref = controller.s_des if isinstance(controller, LegacyController) else leg.s_des
-    if not use_grid and (
-        not np.array_equal(K, leg.K) or eta != leg.eta or s_ref != leg.s_des
-    ):
-        raise ValueError("`policy`: a LegacyController must be the scenario's own u0")
-    out = np.empty((x0.shape[1], _NCOL))
-    _verify_kernel(
-        np.ascontiguousarray(x0), dt, n_steps, scenario.params.as_array(), lag, use_grid,
-        table, lo, dx, shape, strides, np.asarray(leg.K, float), leg.eta, leg.s_des, clip,
-        scenario.input.u_lo, scenario.input.u_hi, geom, d.theta_max,
-        scenario.synthesis.kappa, out,
-    )
-    return out
-
-
-def _generic(
-    scenario: SegwayScenario,
-    controller: Callable[[Array], Array],
-    x0: Array,
-    dt: float,
-    n_steps: int,
-    clip: bool,
-    window: int = 250,
-) -> Array:
-    from densafe.density.rollout import RolloutError, closed_loop, rollout
-
-    u_lo, u_hi = scenario.input.u_lo, scenario.input.u_hi
-    leg = scenario.legacy_controller()
-    kappa = scenario.synthesis.kappa
-    tmax = scenario.danger.theta_max
-
-    def pol(x: Array) -> Array:
-        u = np.asarray(controller(x), dtype=float).reshape((1,) + x.shape[1:])
-        return np.clip(u, u_lo, u_hi) if clip else u
-
-    f = closed_loop(scenario.dynamics(), pol)
-    N = x0.shape[1]
-    out = np.zeros((N, _NCOL))
-    out[:, _DMIN] = obstacle_signed_distance(x0, scenario.obstacle, scenario.params)
-    out[:, _THMAX] = np.abs(x0[2])
-    out[:, _START] = (out[:, _DMIN] < 0) | (out[:, _THMAX] > tmax)
-    out[:, _TUNSAFE] = np.where(out[:, _START] > 0, 0.0, -1.0)
-    x = x0.copy()
-    k = 0
-    while k < n_steps:
-        W = min(window, n_steps - k)
-        try:
-            ro = rollout(f, x, t_s=dt, n_steps=W)
-        except RolloutError as err:  # pragma: no cover - the compiled path handles divergence
-            raise ValueError(f"`policy`: the closed loop diverged: {err}") from err
-        X = ro.states  # (W+1, 4, N); index j is time (k + j) dt
-        Xs = np.moveaxis(X[:-1], 0, 1)  # (4, W, N) step starts
-        du = pol(Xs)[0] - leg(Xs)[0]
-        wts = np.exp(-kappa * dt * (k + np.arange(W)))[:, None]
-        out[:, _COST] += (wts * du**2).sum(axis=0) * dt
-        Xn = np.moveaxis(X[1:], 0, 1)  # (4, W, N) step ends
-        d = obstacle_signed_distance(Xn, scenario.obstacle, scenario.params)
-        a = np.abs(Xn[2])
-        out[:, _DMIN] = np.minimum(out[:, _DMIN], d.min(axis=0))
-        out[:, _THMAX] = np.maximum(out[:, _THMAX], a.max(axis=0))
-        o, t = (d < 0).any(axis=0), (a > tmax).any(axis=0)
-        out[:, _OBS] = np.maximum(out[:, _OBS], o)
-        out[:, _TILT] = np.maximum(out[:, _TILT], t)
-        hit = (d < 0) | (a > tmax)
-        first = np.argmax(hit, axis=0)
-        new = hit.any(axis=0) & (out[:, _TUNSAFE] < 0)
-        out[new, _TUNSAFE] = (k + first[new] + 1) * dt
-        x = X[-1]
-        k += W
-    out[:, _OBS] = np.maximum(out[:, _OBS], out[:, _DMIN] < 0)
-    out[:, [_S, _V, _TH, _THD]] = x.T
-    return out
+    if box is None:
+        blo, bhi = np.full(n, -np.inf), np.full(n, np.inf)
+        per = np.zeros(n, dtype=np.bool_)
+    else:
+        blo, bhi = np.asarray(box.lo, float), np.asarray(box.hi, float)
+        per = np.asarray(box.periodic, dtype=np.bool_)
+    if use_grid and not np.array_equal(per, periodic):
+        raise ValueError("`grid` and the policy's grid disagree on which axes are periodic")
+    cost = problem.cost
+    assert isinstance(cost, QuadraticCost)
+    clear, c = np.empty(N), np.empty(N)
+    flags = np.zeros((N, 4), dtype=np.int8)
+    t_un, final = np.empty(N), np.empty((n, N))
+    x = np.ascontiguousarray(_wrap(np.asarray(x0, float), box))
+    _mc_kernel(compiled.rhs, compiled.nominal, compiled.distance,
+               np.ascontiguousarray(compiled.p, dtype=float), x, float(dt), int(n_steps),
+               use_grid, table, lo, dx, shape, strides, per, blo, bhi, bool(clip),
+               np.ascontiguousarray(problem.u_lo), np.ascontiguousarray(problem.u_hi),
+               np.ascontiguousarray(cost.R), float(problem.kappa), clear, c, flags, t_un, final)
+    div = flags[:, 3] > 0
+    left = (flags[:, 2] > 0) | _outside(x, box)
+    return RunSummary(clearance=clear, unsafe=flags[:, 0] > 0, start_unsafe=flags[:, 1] > 0,
+                      left_grid=left, diverged=div, goal=goal.at_goal(final) & ~div,
+                      t_unsafe=t_un, cost=c, final=final)
 
 
 def simulate(
-    scenario: SegwayScenario,
-    policy: Callable[[Array], Array],
+    problem: SafeControlProblem,
+    controller: Callable[[Array], Array],
     x0: ArrayLike,
     *,
-    dt: float = 1e-3,
-    horizon: float | None = None,
+    dt: float,
+    horizon: float,
+    grid: Grid | None = None,
+    danger: Callable[[Array], Any] | None = None,
+    distance: Callable[[Array], Any] | None = None,
+    goal: Callable[[Array], Any] | None = None,
+    goal_mode: str = "final",
+    compiled: CompiledSystem | None = None,
+    nominal: Callable[[Array], Array] | None = None,
     clip_input: bool = True,
     engine: str = "auto",
-) -> Array:
-    """Per-run summaries of the closed loop from given initial states.
+) -> RunSummary:
+    """Per-run summaries of the closed loop ``x' = F(x, u(x))`` from given initial states.
 
     Parameters
     ----------
-    scenario : SegwayScenario
-    policy : callable
-        ``u(x)``, ``(4, N) -> (1, N)``.
-    x0 : array_like, shape (4, N)
+    problem : SafeControlProblem
+        Dynamics, cost (for the discounted cost), ``kappa`` and the input box.
+    controller : callable
+        ``u(x)``, state-first ``(n, N) -> (m, N)``.
+    x0 : array_like, shape (n, N)
     dt, horizon : float
-        RK4 step (at most 1 ms) and horizon (s; the scenario's by default).
+        RK4 step and horizon.
+    grid : Grid, optional
+        Its periodic axes wrap after each step; leaving its box on a bounded axis is
+        counted (``left_grid``).
+    danger, distance : callable, optional
+        The exact danger test and signed distance (defaults: ``problem.danger`` and
+        ``problem.distance``; ``problem.danger`` may carry a grid margin).
+    goal : callable, optional
+        Goal test of states; judged on the final state (``goal_mode="final"``) or at any
+        step (``"ever"``).
+    compiled, nominal :
+        The system's :class:`CompiledSystem` and its nominal controller: with both, a
+        :class:`GridPolicy` or ``nominal`` itself runs in the compiled engine.
     clip_input : bool
-        Clip the input to ``[u_lo, u_hi]``.
-    engine : {"auto", "compiled", "rollout"}
-        ``"compiled"`` needs a GridPolicy or the scenario's LegacyController.
+        Clip the applied input to ``[u_lo, u_hi]``.
+    engine : {"auto", "compiled", "vectorized"}
 
     Returns
     -------
-    ndarray, shape (N, 12)
-        Columns: min signed distance, max |theta|, discounted cost, final s, v, theta,
-        theta_dot, first unsafe time (-1 if none), entered obstacle, exceeded theta_max,
-        diverged, unsafe at t = 0.
+    RunSummary
     """
+    if not isinstance(problem, SafeControlProblem):
+        raise TypeError("`problem` must be a SafeControlProblem")
+    if not callable(controller):
+        raise TypeError("`controller` must be callable u(x)")
+    if engine not in ENGINES:
+        raise ValueError(f"`engine` must be one of {ENGINES}, got {engine!r}")
     xa = np.asarray(x0, dtype=float)
-    if xa.ndim != 2 or xa.shape[0] != 4:
-        raise ValueError(f"`x0` must have shape (4, N), got {xa.shape}")
-    if not callable(policy):
-        raise TypeError("`policy` must be callable u(x)")
-    T = scenario.horizon if horizon is None else float(horizon)
-    n_steps = _check_dt_horizon(dt, T)
-    fast = isinstance(policy, LegacyController) or (
-        isinstance(policy, GridPolicy) and policy.grid.ndim == 4 and policy.n_inputs == 1
-    )
-    if engine not in ("auto", "compiled", "rollout"):
-        raise ValueError(f"`engine` must be 'auto', 'compiled' or 'rollout', got {engine!r}")
+    n = problem.supply.ndim
+    if xa.ndim != 2 or xa.shape[0] != n:
+        raise ValueError(f"`x0` must have shape ({n}, N), got {xa.shape}")
+    if grid is not None and grid.ndim != n:
+        raise ValueError(f"`grid` has {grid.ndim} axes but the problem {n} states")
+    n_steps = _steps(dt, horizon)
+    dist = problem.distance if distance is None else distance
+    dang = danger
+    if dang is None and dist is None:
+        dang = problem.danger
+    judge = _Judge(dang, dist, goal, goal_mode)
+    fast = _compiled_ok(problem, controller, compiled, nominal, n)
     if engine == "compiled" and not fast:
-        raise ValueError("`engine`='compiled' needs a 4-D GridPolicy or the LegacyController")
-    if engine == "compiled" or (engine == "auto" and fast):
-        return _compiled(scenario, policy, xa, dt, n_steps, clip_input)
-    return _generic(scenario, policy, xa, dt, n_steps, clip_input)
+        raise ValueError("`engine`='compiled' needs `compiled`, a QuadraticCost without state "
+                         "cost, and a GridPolicy or the `nominal` controller")
+    if fast and engine != "vectorized" and goal_mode == "final":
+        assert compiled is not None
+        return _run_compiled(problem, controller, compiled, xa, dt, n_steps, grid, clip_input,
+                             judge)
+    return _vectorized(problem, controller, xa, dt, n_steps, grid, judge, clip_input)
 
 
-def _pct(a: Array) -> dict[str, float]:
-    return {f"p{p:g}": float(v) for p, v in zip(PERCENTILES, np.percentile(a, PERCENTILES),
-                                                  strict=True)}
+def trajectories(
+    problem: SafeControlProblem,
+    controller: Callable[[Array], Array],
+    x0: ArrayLike,
+    *,
+    dt: float,
+    horizon: float,
+    grid: Grid | None = None,
+    n_records: int = 400,
+    clip_input: bool = True,
+) -> tuple[Array, Array, Array]:
+    """Recorded closed-loop runs for figures (RK4, periodic axes wrapped).
+
+    Returns
+    -------
+    t : ndarray, shape (T,)
+    x : ndarray, shape (T, n, N)
+    u : ndarray, shape (T, m, N)
+        The applied input at the recorded states. A run that becomes non-finite stops
+        there (NaN afterwards).
+    """
+    xa = np.array(x0, dtype=float)
+    if xa.ndim == 1:
+        xa = xa[:, None]
+    n_steps = _steps(dt, horizon)
+    every = max(1, n_steps // max(1, int(n_records)))
+    m = problem.u_lo.size
+    lo, hi = problem.u_lo[:, None], problem.u_hi[:, None]
+
+    def pol(x: Array) -> Array:
+        u = np.asarray(controller(x), dtype=float).reshape(m, x.shape[1])
+        return np.clip(u, lo, hi) if clip_input else u
+
+    def f(x: Array) -> Array:
+        return np.asarray(problem.dynamics(x, pol(x)), dtype=float)
+
+    x = _wrap(xa, grid)
+    ts, xs, us = [0.0], [x.copy()], [pol(x)]
+    for k in range(1, n_steps + 1):
+        with np.errstate(all="ignore"):
+            x = _rk4_step(f, x, dt)
+        x = np.where(np.isfinite(x), x, np.nan)
+        x[:, ~np.all(np.isfinite(x), axis=0)] = np.nan
+        x = _wrap(x, grid)
+        if k % every == 0:
+            ts.append(k * dt)
+            xs.append(x.copy())
+            ok = np.all(np.isfinite(x), axis=0)
+            u = np.full((m, x.shape[1]), np.nan)
+            if ok.any():
+                u[:, ok] = pol(x[:, ok])
+            us.append(u)
+    return np.asarray(ts), np.stack(xs), np.stack(us)
 
 
-def _summarize(name: str, res: Array, s_des: float, wall: float) -> ControllerReport:
-    n = res.shape[0]
-    unsafe = (res[:, _OBS] > 0) | (res[:, _TILT] > 0) | (res[:, _BAD] > 0)
-    k = int(unsafe.sum())
-    err = np.abs(res[:, _S] - s_des)
-    err = np.where(np.isfinite(err), err, np.inf)
-    cost = res[:, _COST]
+def _summarize(name: str, r: RunSummary, has_distance: bool, has_goal: bool, engine: str,
+               wall: float) -> ControllerReport:
+    n = r.unsafe.size
+    k = int(r.unsafe.sum())
+    cl = r.clearance
+    fin = cl[np.isfinite(cl)]
     return ControllerReport(
         name=name, n_runs=n, n_unsafe=k, frac_unsafe=k / n,
         unsafe_upper95=clopper_pearson(k, n)[1],
-        n_obstacle=int((res[:, _OBS] > 0).sum()), n_tilt=int((res[:, _TILT] > 0).sum()),
-        n_start_unsafe=int((res[:, _START] > 0).sum()), n_diverged=int((res[:, _BAD] > 0).sum()),
-        mean_cost=float(cost.mean()),
-        cost_sem=float(cost.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0,
-        closest_approach=float(res[:, _DMIN].min()), closest_percentiles=_pct(res[:, _DMIN]),
-        frac_reached=float((err <= REACH_TOL).mean()),
-        max_abs_theta=float(res[:, _THMAX].max()),
-        final_error_percentiles=_pct(np.where(np.isfinite(err), err, 1e300)),
-        wall_s=wall,
+        n_start_unsafe=int(r.start_unsafe.sum()), n_diverged=int(r.diverged.sum()),
+        n_left_grid=int(r.left_grid.sum()),
+        clearance_median=float(np.median(fin)) if has_distance and fin.size else None,
+        clearance_worst=float(fin.min()) if has_distance and fin.size else None,
+        goal_fraction=float(r.goal.mean()) if has_goal else None,
+        mean_cost=float(r.cost.mean()),
+        cost_sem=float(r.cost.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0,
+        engine=engine, wall_s=wall,
     )
 
 
 def verify(
-    scenario: SegwayScenario,
-    policy: Callable[[Array], Array] | Mapping[str, Callable[[Array], Array]],
+    problem: SafeControlProblem,
+    controllers: Callable[[Array], Array] | Mapping[str, Callable[[Array], Array]],
     *,
     samples: int = 10_000,
     seed: int = 0,
-    dt: float = 1e-3,
-    horizon: float | None = None,
-    chunk: int = 2_500,
-    include_legacy: bool = True,
+    dt: float,
+    horizon: float,
+    grid: Grid | None = None,
+    nominal: Callable[[Array], Array] | None = None,
+    danger: Callable[[Array], Any] | None = None,
+    distance: Callable[[Array], Any] | None = None,
+    goal: Callable[[Array], Any] | None = None,
+    goal_mode: str = "final",
+    compiled: CompiledSystem | None = None,
     clip_input: bool = True,
+    chunk: int = 2_000,
+    engine: str = "auto",
+    progress: bool = False,
 ) -> VerificationReport:
     """Monte Carlo check of controllers from ``samples`` initial states drawn from ``phi_+``.
 
     Parameters
     ----------
-    scenario : SegwayScenario
-    policy : callable or mapping of str to callable
-        Controller(s) ``u(x)``, state-first ``(4, N) -> (1, N)``; typically a
-        :class:`~densafe.policy.GridPolicy` of ``u*``. A single callable is named ``"policy"``.
-    samples : int
-        Runs per controller (the same initial states for every controller).
-    seed : int
-        Seed of the initial-state draw.
-    dt : float
-        RK4 step (s), at most 1e-3.
-    horizon : float, optional
-        Seconds; ``scenario.synthesis.horizon`` by default.
+    problem : SafeControlProblem
+    controllers : callable or mapping of str to callable
+        ``u(x)``, state-first ``(n, N) -> (m, N)``, e.g. ``{"u*": result.controller()}``.
+        A single callable is named ``"policy"``.
+    samples, seed : int
+        Runs per controller (the same initial states for every controller) and the seed of
+        their draw.
+    dt, horizon : float
+        RK4 step and horizon.
+    grid : Grid, optional
+        Periodic axes wrap; exits from its box are counted.
+    nominal : callable, optional
+        The nominal controller ``u0``; reported as ``"u0"`` unless a controller has that
+        name already.
+    danger, distance, goal, goal_mode, compiled, clip_input, engine :
+        As :func:`simulate`.
     chunk : int
-        Runs simulated at once (memory and the rollout engine's window).
-    include_legacy : bool
-        Also report the legacy controller ``u0`` (as ``"u0"``).
-    clip_input : bool
-        Clip the applied input to ``[u_lo, u_hi]``.
+        Runs simulated at once (memory, and the progress bar's unit).
+    progress : bool
+        A tqdm bar over the runs.
 
     Returns
     -------
     VerificationReport
     """
-    if not isinstance(scenario, SegwayScenario):
-        raise TypeError("`scenario` must be a SegwayScenario")
     if not (isinstance(samples, int | np.integer) and samples >= 1):
         raise ValueError(f"`samples` must be a positive integer, got {samples!r}")
     if not (isinstance(chunk, int | np.integer) and chunk >= 1):
         raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}")
-    T = scenario.horizon if horizon is None else float(horizon)
-    _check_dt_horizon(dt, T)
+    _steps(dt, horizon)
     ctrls: dict[str, Callable[[Array], Array]]
-    if isinstance(policy, Mapping):
-        ctrls = dict(policy)
-    elif callable(policy):
-        ctrls = {"policy": policy}
+    if isinstance(controllers, Mapping):
+        ctrls = dict(controllers)
+    elif callable(controllers):
+        ctrls = {"policy": controllers}
     else:
-        raise TypeError("`policy` must be callable or a mapping of names to callables")
+        raise TypeError("`controllers` must be callable or a mapping of names to callables")
     for nm, c in ctrls.items():
         if not callable(c):
-            raise TypeError(f"`policy[{nm!r}]` must be callable")
-    if include_legacy and "u0" not in ctrls:
-        ctrls["u0"] = scenario.legacy_controller()
-    x0 = scenario.supply().sample(int(samples), np.random.default_rng(seed))
+            raise TypeError(f"`controllers[{nm!r}]` must be callable")
+    if nominal is not None and "u0" not in ctrls:
+        ctrls["u0"] = nominal
+    x0 = problem.supply.sample(int(samples), np.random.default_rng(seed))
+    dist = problem.distance if distance is None else distance
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(ctrls) * int(samples), desc="verify", unit="run",
+                   dynamic_ncols=True)
     reports = {}
-    for nm, c in ctrls.items():
-        t0 = time.perf_counter()
-        parts = [
-            simulate(scenario, c, x0[:, a : a + chunk], dt=dt, horizon=T, clip_input=clip_input)
-            for a in range(0, x0.shape[1], chunk)
-        ]
-        res = np.concatenate(parts, axis=0)
-        reports[nm] = _summarize(nm, res, scenario.legacy.s_des, time.perf_counter() - t0)
-    return VerificationReport(
-        controllers=reports, samples=int(samples), seed=int(seed), dt=float(dt), horizon=T,
-        kappa=scenario.synthesis.kappa, model=scenario.model.model, clip_input=clip_input,
-        scenario=scenario.to_json_dict(),
-    )
+    try:
+        for nm, c in ctrls.items():
+            t0 = time.perf_counter()
+            eng = ("compiled" if engine != "vectorized" and goal_mode == "final"
+                   and _compiled_ok(problem, c, compiled, nominal, x0.shape[0])
+                   else "vectorized")
+            if bar is not None:
+                bar.set_postfix(controller=nm, engine=eng, refresh=False)
+            parts = []
+            for a in range(0, x0.shape[1], int(chunk)):
+                parts.append(simulate(
+                    problem, c, x0[:, a: a + int(chunk)], dt=dt, horizon=horizon, grid=grid,
+                    danger=danger, distance=dist, goal=goal, goal_mode=goal_mode,
+                    compiled=compiled, nominal=nominal, clip_input=clip_input,
+                    engine="vectorized" if eng == "vectorized" else "compiled"))
+                if bar is not None:
+                    bar.update(parts[-1].unsafe.size)
+            res = RunSummary.concatenate(parts)
+            reports[nm] = _summarize(nm, res, dist is not None, goal is not None, eng,
+                                     time.perf_counter() - t0)
+    finally:
+        if bar is not None:
+            bar.close()
+    return VerificationReport(controllers=reports, samples=int(samples), seed=int(seed),
+                              dt=float(dt), horizon=float(horizon), kappa=float(problem.kappa),
+                              clip_input=bool(clip_input))

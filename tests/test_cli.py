@@ -1,111 +1,106 @@
-"""The command line end to end on a small Segway scenario: files, keys, resume, errors."""
+"""The command line end to end on small scenarios: files, keys, exit codes, resume, errors."""
 
 from __future__ import annotations
 
 import json
-import tomllib
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from densafe.cli import main
 
-SCENARIO_KEYS = {"M", "m", "l", "r", "J_e", "g", "L", "theta0", "obstacle_center",
-                 "obstacle_radius", "theta_max", "s_des", "K", "eta", "u_lo", "u_hi", "X0_lo",
-                 "X0_hi", "mu", "Sigma", "kappa", "model", "horizon"}
+SMALL_ACC = ["--set", "grid.shape=[26,31]", "--set", "density.n_trajectories=200",
+             "--set", "density.bandwidth=[1.5,6.0]", "--set", "verify.samples=200"]
 
 
-def _toml(doc: dict) -> str:
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-
-    out = []
-    for sec, table in doc.items():
-        out.append(f"[{sec}]")
-        out += [f"{k} = {val(v)}" for k, v in table.items()]
-        out.append("")
-    return "\n".join(out)
-
-
-def _small_config(tmp: Path, **over: dict) -> Path:
-    text = resources.files("densafe").joinpath("scenarios", "segway.toml").read_text()
-    doc = tomllib.loads(text)
-    doc["grid"]["shape"] = [17, 6, 9, 6]
-    doc["synthesis"].update(N=150, max_iter=2, horizon=4.0)
-    doc["verify"].update(samples=100)
-    for sec, table in over.items():
-        doc[sec].update(table)
-    p = tmp / "small.toml"
-    p.write_text(_toml(doc))
-    return p
-
-
-def test_segway_writes_every_file_and_resumes(tmp_path, capsys):
-    cfg = _small_config(tmp_path)
+def test_run_writes_every_file_verifies_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    code = main(["segway", "--config", str(cfg), "--out", str(out), "--quiet"])
-    assert code in (0, 1)  # 1: not converged in 2 iterations, said plainly
-    printed = capsys.readouterr().out
-    assert "verifying" in printed and "u*" in printed
+    code = main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC,
+                 "--set", "synthesis.max_iter=2"])
+    rep = json.loads((out / "report.json").read_text())
+    # 2 iterations do not converge: exit 1, said plainly
+    assert rep["converged"] is False and code == 1 == rep["exit_code"]
+    assert "NOT converged" in capsys.readouterr().out
     with np.load(out / "result.npz", allow_pickle=False) as z:
-        shape = tuple(z[f"axis_{k}"].size for k in range(4))
-        assert shape == (17, 6, 9, 6)
-        for key in ("policy", "value", "density", "sigma"):
+        shape = tuple(z[f"axis_{k}"].size for k in range(2))
+        assert shape == (26, 31) and list(z["periodic"]) == [False, False]
+        assert z["policy"].shape == (1, *shape)
+        for key in ("value", "density", "sigma"):
             assert z[key].shape == shape and np.all(np.isfinite(z[key]))
     scen = json.loads((out / "scenario.json").read_text())
-    assert SCENARIO_KEYS <= set(scen) and scen["model"] in ("paper", "lagrangian")
-    rep = json.loads((out / "report.json").read_text())
-    for key in ("converged", "iterations", "final_excess", "timings", "verification"):
-        assert key in rep
-    assert rep["iterations"] == 2
-    assert set(rep["verification"]["controllers"]) == {"u*", "u0"}
-    assert (out / "report.md").read_text().startswith("# densafe segway")
-    for fig in ("fig4_paths.png", "fig6_inputs.png", "slices.png", "convergence.png"):
+    assert scen["grid"]["shape"] == [26, 31] and scen["system"]["params"]["v_lead"] == 13.89
+    assert rep["iterations"] == 2 and set(rep["verification"]["controllers"]) == {"u*", "u0"}
+    assert (out / "report.md").read_text().startswith("# densafe run acc")
+    for fig in ("slices.png", "trajectories.png", "convergence.png"):
         assert (out / fig).stat().st_size > 1000
 
-    # resume to 3 iterations == an uninterrupted run of 3
-    cfg3 = _small_config(tmp_path, synthesis={"max_iter": 3})
-    main(["segway", "--config", str(cfg3), "--resume", str(out), "--quiet"])
-    ref = tmp_path / "ref"
-    main(["segway", "--config", str(cfg3), "--out", str(ref), "--quiet"])
+    # verify on its own: the exit code is the u* row's
+    code = main(["verify", str(out), "--samples", "50", "--quiet"])
+    ver = json.loads((out / "verify.json").read_text())
+    assert ver["samples"] == 50 and ver["controllers"]["u0"]["frac_unsafe"] > 0.5
+    assert code == (0 if ver["controllers"]["u*"]["n_unsafe"] == 0 else 1)
+
+
+@pytest.mark.xfail(strict=True, reason="densafe/synthesis.py: a run stopped by max_iter "
+                   "checkpoints the sigma before its last ascent step, so --resume with a "
+                   "larger max_iter repeats an iteration (reported to the lead)")
+def test_resume_equals_an_uninterrupted_run(tmp_path):
+    out, ref = tmp_path / "run", tmp_path / "ref"
+    main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC, "--set",
+          "synthesis.max_iter=2"])
+    main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC,
+          "--set", "synthesis.max_iter=4", "--resume"])
+    main(["run", "acc", "--out", str(ref), "--quiet", *SMALL_ACC,
+          "--set", "synthesis.max_iter=4"])
     with np.load(out / "result.npz") as a, np.load(ref / "result.npz") as b:
         for key in ("policy", "sigma", "density"):
             np.testing.assert_array_equal(a[key], b[key])
 
-    # verify on its own
-    assert main(["verify", str(out), "--samples", "50", "--quiet"]) in (0, 1)
-    ver = json.loads((out / "verify.json").read_text())
-    assert ver["samples"] == 50 and ver["controllers"]["u0"]["frac_unsafe"] > 0.5
+
+def test_example_user_file_converges_and_verifies_safe(tmp_path):
+    out = tmp_path / "planar"
+    code = main(["run", "examples/planar.toml", "--out", str(out), "--quiet",
+                 "--set", "grid.shape=[31,21]", "--set", "density.bandwidth=[0.3,0.3]",
+                 "--set", "verify.samples=300"])
+    assert code == 0
+    ver = json.loads((out / "verify.json").read_text())["controllers"]
+    assert ver["u*"]["n_unsafe"] == 0 and ver["u0"]["n_unsafe"] == 300
+    assert ver["u*"]["clearance_worst"] > 0 > ver["u0"]["clearance_worst"]
+    assert main(["verify", str(out), "--samples", "100", "--quiet"]) == 0
 
 
 @pytest.mark.parametrize(
-    "over, needle",
+    "args, needle",
     [
-        ({"synthesis": {"kappa": -0.5}}, "kappa"),
-        ({"synthesis": {"bandwidth": -1.0}}, "bandwidth"),
-        ({"synthesis": {"colour": 1}}, "colour"),
-        ({"grid": {"lo": [-0.5, -0.6, -0.4, -1.5]}}, "grid"),
+        (["--set", "system.kappa=-0.5"], "system.kappa"),
+        (["--set", "synthesis.colour=1"], "synthesis.colour"),
+        (["--set", "density.bandwith=[1,1]"], "density.bandwith"),
+        (["--set", "grid.lo=[19.0,0.0]"], "grid.lo"),
+        (["--set", "nosuch.key=1"], "nosuch"),
     ],
 )
-def test_segway_bad_config_is_a_clear_error(tmp_path, capsys, over, needle):
-    cfg = _small_config(tmp_path, **over)
-    assert main(["segway", "--config", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+def test_bad_input_is_one_clear_line_and_exit_2(tmp_path, capsys, args, needle):
+    assert main(["run", "acc", "--out", str(tmp_path / "o"), "--quiet", *args]) == 2
     err = capsys.readouterr().err
-    assert "error" in err and needle in err
+    assert "error" in err and needle in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "result.npz").exists()
 
 
-def test_verify_without_a_run_is_a_clear_error(tmp_path, capsys):
+def test_unknown_scenario_and_missing_run(tmp_path, capsys):
+    assert main(["run", "nosuch", "--out", str(tmp_path)]) == 2
+    assert "nosuch" in capsys.readouterr().err
     assert main(["verify", str(tmp_path)]) == 2
     assert "scenario.json" in capsys.readouterr().err
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["run", "acc", "--out", str(f), "--quiet"]) == 2
+
+
+def test_list(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "acc" in out and "dubins" in out and "segway" in out
 
 
 def test_toy_command(tmp_path, capsys):

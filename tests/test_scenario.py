@@ -1,135 +1,157 @@
-"""Loading and validating the Segway TOML scenario."""
+"""Generic scenario files: shipped names, validation that names the key, base merge, --set."""
 
 import json
-import tomllib
 
 import numpy as np
 import pytest
 
 from densafe.scenario import (
-    DangerConfig,
-    SegwayScenario,
-    default_scenario_path,
+    list_scenarios,
     load_scenario,
-    tip_in_obstacle_probability,
+    merge,
+    parse_override,
+    scenario_from_dict,
 )
-from densafe.systems.segway import Obstacle, obstacle_signed_distance
-
-JSON_KEYS = {
-    "M", "m", "l", "r", "J_e", "g", "L", "theta0", "obstacle_center", "obstacle_radius",
-    "theta_max", "s_des", "K", "eta", "u_lo", "u_hi", "X0_lo", "X0_hi", "mu", "Sigma",
-    "kappa", "model", "horizon",
-}
 
 
-@pytest.fixture(scope="module")
-def doc():
-    return tomllib.loads(default_scenario_path().read_text())
-
-
-def _bad(doc, section, key, value):
-    d = {k: dict(v) for k, v in doc.items()}
-    if value is KeyError:
-        del d[section][key]
-    else:
-        d[section][key] = value
-    return d
-
-
-def test_default_scenario_loads():
-    sc = load_scenario()
-    assert sc.grid().size == 148176
-    assert sc.model.model == "paper"
-    j = sc.to_json_dict()
-    assert JSON_KEYS <= set(j)
-    json.dumps(j)
-    assert len(j["K"]) == 4
-    # round trip
-    sc2 = SegwayScenario.from_dict(sc.to_toml_dict())
-    assert sc2.to_json_dict() == {**j, "source": "<dict>"}
-
-
-def test_builders():
-    sc = load_scenario()
+@pytest.mark.parametrize("name", ["segway", "dubins", "acc"])
+def test_shipped_scenarios_load_and_round_trip(name, tmp_path):
+    sc = load_scenario(name)
+    doc = sc.to_dict()
+    json.dumps(doc)
+    assert set(doc) == {"system", "grid", "supply", "synthesis", "density", "verify"}
+    assert doc["system"]["name"] == name and doc["system"]["kappa"] == sc.kappa
+    # defaults are filled in: every field of every settings object is present
+    assert {"tol", "eps", "step", "alpha", "max_iter", "seed"} <= set(doc["synthesis"])
+    assert {"samples", "seed", "dt", "horizon", "chunk", "clip_input"} <= set(doc["verify"])
+    again = scenario_from_dict(json.loads(json.dumps(doc)))
+    assert again.to_dict() == doc
+    p = tmp_path / "scenario.json"
+    p.write_text(json.dumps(doc))
+    assert load_scenario(p).to_dict() == doc
+    prob = sc.problem()
     g = sc.grid()
-    mask = sc.danger_mask(g)
-    assert mask.shape == g.shape and mask.dtype == bool
-    assert 0 < mask.mean() < 0.5
-    # the shipped margin is 0 (the KDE bandwidth is the margin); a margin only adds nodes
-    raw = sc.in_danger(g.points())
-    np.testing.assert_array_equal(mask, raw)
-    wide = sc.in_danger(g.points(), margin=0.04)
-    assert np.all(wide >= raw) and wide.sum() > raw.sum()
-    x = g.points()[:, :3, 0, 0, 0]
-    assert sc.dynamics()(x, np.zeros((1, 3))).shape == (4, 3)
-    u0 = sc.legacy_controller()
-    np.testing.assert_allclose(sc.cost()(x, u0(x)), 0.0)
-    sup = sc.supply()
-    assert 0 < sup.total < 1
-    lo, hi = sc.input_box()
-    assert lo[0] < 0 < hi[0]
+    assert prob.kappa == sc.kappa and prob.supply.ndim == g.ndim
+    assert 0 < prob.danger_mask(g).mean() < 0.5
+
+
+def test_list():
+    assert {"segway", "dubins", "acc"} <= set(list_scenarios())
+
+
+def _write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
 
 
 @pytest.mark.parametrize(
-    ("section", "key", "value", "match"),
+    ("text", "needle"),
     [
-        ("synthesis", "kappa", -0.5, "synthesis.kappa"),
-        ("synthesis", "bandwidth", -1.0, "synthesis.bandwidth"),
-        ("synthesis", "kappa", KeyError, "synthesis.kappa"),
-        ("synthesis", "colour", 3, "synthesis.colour"),
-        ("model", "model", "newton", "model.model"),
-        ("verify", "dt", 0.01, "verify.dt"),
-        ("grid", "lo", [-1.0, -0.6, -0.4, -1.5], "grid.lo"),  # does not contain X0 in s
-        ("grid", "hi", [2.1, 2.0, 0.4, 0.01], "grid.hi"),  # theta_dot range misses X0
-        ("grid", "shape", [49, 14, 18], "grid.shape"),
-        ("danger", "obstacle_center", [-1.5, 0.94], "danger.obstacle_center"),
-        ("danger", "theta_max", 0.005, "danger.theta_max"),
-        ("danger", "obstacle_radius", 0.0, "danger.obstacle_radius"),
-        ("input", "u_lo", 50.0, "input.u_lo"),
-        ("supply", "Sigma", [0.25, 0.01, -1e-4, 4e-4], "supply.Sigma"),
-        ("legacy", "Q", [1, 2, 3], "legacy.Q"),
+        ('base = "dubins"\n[colour]\nx = 1\n', "colour"),
+        ('base = "dubins"\n[grid]\nspacing = 1\n', "grid.spacing"),
+        ('base = "dubins"\n[system.params]\nwheels = 3\n', "system.params.wheels"),
+        ('base = "dubins"\n[density]\nbandwith = [0.2, 0.2, 0.3]\n', "density.bandwith"),
+        ('base = "dubins"\n[synthesis]\nstepsize = 3\n', "synthesis.stepsize"),
+        ('base = "dubins"\n[verify]\nsamples = 0\n', "verify.samples"),
+        ('base = "dubins"\n[system]\nkappa = -1\n', "system.kappa"),
+        ('base = "dubins"\n[grid]\nshape = [10, 10]\n', "grid.shape"),
+        ('base = "dubins"\n[grid]\nperiodic = [false, true]\n', "grid.periodic"),
+        ('base = "dubins"\n[supply]\nmean = [-5.0, 0.0, 0.0]\n', "supply.mean"),
+        ('base = "dubins"\n[supply]\ncov = [0.01, -0.01, 0.01]\n', "supply.cov"),
+        ('base = "dubins"\n[grid]\nlo = [-1.0, -2.0, -3.14159]\n', "grid.lo"),
+        ('base = "nosuch"\n', "nosuch"),
+        ('base = "dubins"\n[system]\nname = "unicycle"\n', "system.name"),
+        ('base = "segway"\n[system.params]\nobstacle_center = [-1.55, 0.94]\n',
+         "obstacle_center"),
+        ('base = "segway"\n[system.params]\nmodel = "newton"\n', "model"),
+        ("this is = not toml [", "s.toml"),
     ],
 )
-def test_validation_names_the_key(doc, section, key, value, match):
-    with pytest.raises(ValueError, match=match.replace(".", r"\.")):
-        SegwayScenario.from_dict(_bad(doc, section, key, value))
+def test_validation_names_the_key(tmp_path, text, needle):
+    with pytest.raises(ValueError, match=needle.replace(".", r"\.").replace("[", r"\[")):
+        load_scenario(_write(tmp_path, text))
 
 
-def test_unknown_and_missing_sections(doc):
-    d = {k: dict(v) for k, v in doc.items()}
-    d["extra"] = {}
-    with pytest.raises(ValueError, match="extra"):
-        SegwayScenario.from_dict(d)
-    d = {k: dict(v) for k, v in doc.items() if k != "grid"}
-    with pytest.raises(ValueError, match="grid"):
-        SegwayScenario.from_dict(d)
+def test_not_utf8_names_the_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_bytes(b"[grid]\nlo = \xff\n")
+    with pytest.raises(ValueError, match="bad.toml"):
+        load_scenario(p)
 
 
-def test_obstacle_over_X0_probability():
-    sc = load_scenario()
-    assert sc.x0_obstacle_probability() < 1e-4
-    # centred on the tip of the mean initial state: covers most of phi_+
-    z = (-1.85 + 0.298, 0.9378)
-    bad = sc.to_toml_dict()
-    bad["danger"]["obstacle_center"] = list(z)
-    with pytest.raises(ValueError, match="obstacle"):
-        SegwayScenario.from_dict(bad)
-    # brute force: the probability matches sampling
-    danger = DangerConfig.from_dict(
-        {**sc.danger.to_dict(), "obstacle_center": [-1.0, 1.1], "obstacle_radius": 0.2}
-    )
-    p = tip_in_obstacle_probability(sc.supply_config, danger, sc.params)
-    x = sc.supply().sample(200_000, np.random.default_rng(0))
-    obs = Obstacle((-1.0, 1.1), 0.2)
-    mc = np.mean(obstacle_signed_distance(x, obs, sc.params) < 0)
-    assert p > 0 and abs(mc - p) < 5 * np.sqrt(p / 200_000) + 1e-4
+def test_base_dubins_moves_obstacles_and_start(tmp_path):
+    p = _write(tmp_path, """base = "dubins"
+[[system.params.obstacles]]
+center = [0.5, 0.3]
+radius = 0.4
+[[system.params.obstacles]]
+center = [1.0, -0.8]
+radius = 0.3
+[supply]
+mean = [-2.0, 0.5, 0.0]
+lo = [-2.3, 0.2, -0.3]
+hi = [-1.7, 0.8, 0.3]
+""")
+    sc = load_scenario(p)
+    ref = load_scenario("dubins")
+    d = sc.to_dict()
+    assert d["system"]["params"]["obstacles"] == [
+        {"center": [0.5, 0.3], "radius": 0.4}, {"center": [1.0, -0.8], "radius": 0.3}]
+    assert d["supply"]["mean"] == [-2.0, 0.5, 0.0]
+    # everything else is the base's
+    assert d["grid"] == ref.to_dict()["grid"] and d["synthesis"] == ref.to_dict()["synthesis"]
+    assert d["supply"]["cov"] == ref.to_dict()["supply"]["cov"]
+    dist = sc.problem().distance
+    np.testing.assert_allclose(dist(np.array([[0.5], [0.3], [0.0]])), [-0.4])
 
 
-def test_load_from_path(tmp_path):
-    text = default_scenario_path().read_text().replace('model = "paper"', 'model = "lagrangian"')
-    f = tmp_path / "s.toml"
-    f.write_text(text)
-    sc = load_scenario(f)
-    assert sc.model.model == "lagrangian" and sc.to_json_dict()["model"] == "lagrangian"
-    with pytest.raises(ValueError, match="path"):
-        load_scenario(tmp_path / "missing.toml")
+def test_base_acc_changes_v_lead_and_gap(tmp_path):
+    p = _write(tmp_path, """base = "acc"
+[system.params]
+v_lead = 10.0
+[supply]
+mean = [20.0, 90.0]
+lo = [18.0, 80.0]
+hi = [22.0, 100.0]
+""")
+    d = load_scenario(p).to_dict()
+    assert d["system"]["params"]["v_lead"] == 10.0
+    assert d["system"]["params"]["mass"] == 1650.0
+    assert d["supply"]["lo"] == [18.0, 80.0]
+
+
+def test_overrides():
+    assert parse_override("grid.shape=[21, 15, 12]") == (["grid", "shape"], [21, 15, 12])
+    assert parse_override("synthesis.density=adjoint") == (["synthesis", "density"], "adjoint")
+    assert parse_override("system.params.speed=2") == (["system", "params", "speed"], 2)
+    assert parse_override("verify.clip_input=false")[1] is False
+    with pytest.raises(ValueError, match="section"):
+        parse_override("nosuch.key=1")
+    with pytest.raises(ValueError, match="section.key=value"):
+        parse_override("grid.shape")
+    sc = load_scenario("dubins", ["grid.shape=[21,15,12]", "system.params.speed=2.0"])
+    assert sc.grid().shape == (21, 15, 12) and sc.params.speed == 2.0
+    with pytest.raises(ValueError, match="system.params.sped"):
+        load_scenario("dubins", ["system.params.sped=2.0"])
+
+
+def test_merge_is_deep_and_replaces_lists():
+    a = {"s": {"x": 1, "t": {"y": 2, "z": [1, 2]}}}
+    b = {"s": {"t": {"z": [3]}}}
+    assert merge(a, b) == {"s": {"x": 1, "t": {"y": 2, "z": [3]}}}
+    assert a["s"]["t"]["z"] == [1, 2]  # inputs untouched
+
+
+def test_user_file_relative_to_the_toml(tmp_path):
+    sc = load_scenario("examples/planar.toml")
+    assert sc.name == "planar" and sc.to_dict()["system"]["file"].endswith("planar.py")
+    (tmp_path / "bad.py").write_text("x = 1\n")
+    p = _write(tmp_path, '[system]\nfile = "bad.py"\n[grid]\nlo=[0.0]\nhi=[1.0]\nshape=[5]\n'
+               '[supply]\nmean=[0.5]\ncov=[0.1]\nlo=[0.0]\nhi=[1.0]\n')
+    with pytest.raises(ValueError, match="Params"):
+        load_scenario(p)
+    p = _write(tmp_path, '[system]\nfile = "missing.py"\n[grid]\nlo=[0.0]\nhi=[1.0]\n'
+               'shape=[5]\n[supply]\nmean=[0.5]\ncov=[0.1]\nlo=[0.0]\nhi=[1.0]\n')
+    with pytest.raises(ValueError, match="system.file"):
+        load_scenario(p)

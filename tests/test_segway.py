@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 
 from densafe.scenario import load_scenario
+from densafe.systems import segway
 from densafe.systems.segway import (
     LegacyController,
     Obstacle,
+    Params,
     SegwayParams,
     in_danger,
     linearize,
@@ -15,6 +17,7 @@ from densafe.systems.segway import (
     pole_tip,
     segway_dynamics,
     segway_rhs,
+    tip_in_obstacle_probability,
 )
 from densafe.verify import simulate
 
@@ -86,11 +89,11 @@ def test_linearization_matches_finite_differences():
 
 
 def test_lqr_closed_loop_is_stable_and_solves_riccati():
-    sc = load_scenario()
-    A, B = linearize(sc.params)
-    Q, R = np.diag(sc.legacy.Q), np.array([[sc.legacy.R]])
+    par = Params()
+    A, B = linearize(par.constants)
+    Q, R = np.diag(par.Q), np.array([[par.R]])
     K_lqr = lqr_gain(A, B, Q, R)
-    u0 = sc.legacy_controller()
+    u0 = segway.u0(par)
     np.testing.assert_allclose(u0.K, -K_lqr[0])  # eq. (25)'s sign
     assert np.linalg.eigvals(A - B @ K_lqr).real.max() < -0.1
     # K = R^-1 B^T P with P solving the CARE
@@ -110,13 +113,28 @@ def test_legacy_controller_saturation():
         LegacyController(K=[1, 2, 3, 4], eta=-1, s_des=0)
 
 
-def test_legacy_settles_at_s_des_from_X0():
-    sc = load_scenario()
+def _sim(sc, controller, x0, **kw):
+    par = sc.params
+    kw.setdefault("dt", sc.verify.dt)
+    kw.setdefault("horizon", sc.verify.horizon)
+    kw.setdefault("nominal", controller if isinstance(controller, LegacyController)
+                  else sc.nominal())
+    return simulate(sc.problem(), controller, x0, grid=sc.grid(), danger=segway.danger(par),
+                    distance=segway.distance(par), goal=segway.goal(par),
+                    compiled=segway.compiled(par), **kw)
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return load_scenario("segway")
+
+
+def test_legacy_settles_at_s_des_from_X0(sc):
     x0 = sc.supply().sample(300, np.random.default_rng(3))
-    res = simulate(sc, sc.legacy_controller(), x0, clip_input=False)
-    assert np.all(np.abs(res[:, 3] - sc.legacy.s_des) < 0.05)
-    assert np.all(np.abs(res[:, 4]) < 0.05)
-    assert np.all(res[:, 10] == 0)  # no divergence
+    res = _sim(sc, sc.nominal(), x0, clip_input=False)
+    assert np.all(np.abs(res.final[0] - sc.params.s_des) < 0.05)
+    assert np.all(np.abs(res.final[1]) < 0.05)
+    assert res.goal.all() and not res.diverged.any()
 
 
 def test_pole_tip_at_upright():
@@ -153,21 +171,19 @@ def test_danger_set():
         in_danger(th, obs, 0.35, margin=-1)
 
 
-def test_legacy_is_unsafe_for_most_of_phi_plus():
-    sc = load_scenario()
+def test_legacy_is_unsafe_for_most_of_phi_plus(sc):
     x0 = sc.supply().sample(400, np.random.default_rng(4))
-    res = simulate(sc, sc.legacy_controller(), x0)
-    dmin = res[:, 0]
-    assert np.mean(dmin <= -0.02) >= 0.9  # penetrates by >= 2 cm
-    assert np.mean(res[:, 8] > 0) >= 0.5
-    assert res[:, 1].max() < sc.danger.theta_max  # u0 is unsafe by the obstacle, not the tilt
+    res = _sim(sc, sc.nominal(), x0)
+    # the clearance is the tip distance here: u0 never tilts near theta_max
+    assert np.mean(res.clearance <= -0.02) >= 0.9  # penetrates by >= 2 cm
+    assert np.mean(res.unsafe) >= 0.5
 
 
 class PitchHold:
     """u0, except on s in [s_on, s_off]: hold theta = theta_ref with u0's pitch gains."""
 
     def __init__(self, sc, s_on=-0.2, s_off=0.4, theta_ref=0.15):
-        self.u0 = sc.legacy_controller()
+        self.u0 = sc.nominal()
         self.s_on, self.s_off, self.theta_ref = s_on, s_off, theta_ref
 
     def __call__(self, x):
@@ -177,13 +193,44 @@ class PitchHold:
         return np.where(win, hold, self.u0(x)[0])[None]
 
 
-def test_safe_maneuver_exists():
+def test_safe_maneuver_exists(sc):
     """A pitch-hold before the obstacle passes the tip under it with >= 3 cm and stops."""
-    sc = load_scenario()
     x0 = sc.supply().sample(40, np.random.default_rng(5))
-    res = simulate(sc, PitchHold(sc), x0, engine="rollout")
-    assert np.mean(res[:, 0] >= 0.03) >= 0.9
-    assert np.all(res[:, 1] < sc.danger.theta_max)
-    assert np.mean(np.abs(res[:, 3] - sc.legacy.s_des) < 0.1) >= 0.95
-    # and it stays inside the grid box (checked through final states only here)
-    assert np.all(sc.grid().contains(res[:, 3:7].T))
+    res = _sim(sc, PitchHold(sc), x0)
+    assert np.mean(res.clearance >= 0.03) >= 0.9
+    assert not res.unsafe.any()
+    assert np.mean(res.goal) >= 0.95
+    assert not res.left_grid.any()
+
+
+def test_compiled_matches_vectorized(sc):
+    from densafe import GridPolicy
+
+    g = sc.grid()
+    rng = np.random.default_rng(0)
+    pol = GridPolicy(g, 30 * rng.standard_normal((1,) + g.shape))  # exercises clipping too
+    x0 = sc.supply().sample(20, 1)
+    for c in (pol, sc.nominal()):
+        a = _sim(sc, c, x0, horizon=0.3, engine="compiled")
+        b = _sim(sc, c, x0, horizon=0.3, engine="vectorized")
+        for f in ("clearance", "cost", "final"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-10)
+        np.testing.assert_array_equal(a.unsafe, b.unsafe)
+
+
+def test_obstacle_over_X0_probability_matches_sampling(sc):
+    par = Params(obstacle_center=(-1.0, 1.1), obstacle_radius=0.2)
+    sup = sc.supply()
+    p = tip_in_obstacle_probability(sup, par)
+    x = sup.sample(200_000, np.random.default_rng(0))
+    mc = np.mean(obstacle_signed_distance(x, par.obstacle, par.constants) < 0)
+    assert p > 0 and abs(mc - p) < 5 * np.sqrt(p / 200_000) + 1e-4
+    assert tip_in_obstacle_probability(sup, Params()) < 1e-4
+
+
+def test_params_validation():
+    for bad, key in (({"model": "newton"}, "model"), ({"Q": [1, 2, 3]}, "Q"),
+                     ({"theta_max": 2.0}, "theta_max"), ({"u_lo": 50.0}, "u_lo"),
+                     ({"obstacle_radius": 0.0}, "obstacle_radius")):
+        with pytest.raises(ValueError, match=key):
+            Params(**bad)

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from densafe.systems.toy import KAPPA_TOY, run_toy
+from densafe.app import run_toy
+from densafe.systems.toy import KAPPA_TOY
 
 
 def test_toy_small(tmp_path):
@@ -17,7 +18,7 @@ def test_toy_small(tmp_path):
         assert res.total_mass == pytest.approx(expected, rel=0.01)
     l1, _ = r.differences[("kde", "characteristics")]
     assert l1 < 0.08
-    # the density is where the spiral goes: peak near the supply mean (-2, 2)
+    # the density peaks on the spiral just past the supply mean (-2, 2), near (-1.5, 2.4)
     i, j = np.unravel_index(np.argmax(r.rho_ode), r.rho_ode.shape)
     assert np.hypot(r.grid.axes[0][i] + 1.5, r.grid.axes[1][j] - 2.4) < 1.0
     assert not list(tmp_path.glob("*.tmp"))

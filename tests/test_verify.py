@@ -1,18 +1,15 @@
-"""Monte Carlo verification: Clopper-Pearson, compiled loop vs the rollout engine."""
+"""Generic Monte Carlo verification: closed forms, engine agreement, periodic wrap, exits."""
 
 import json
+import math
 
 import numpy as np
 import pytest
 
-from densafe.policy import GridPolicy
-from densafe.scenario import load_scenario
-from densafe.verify import clopper_pearson, simulate, verify
-
-
-@pytest.fixture(scope="module")
-def sc():
-    return load_scenario()
+from densafe import ControlAffine, Grid, GridPolicy, QuadraticCost, SafeControlProblem
+from densafe.supply import TruncatedGaussian
+from densafe.systems import acc, dubins
+from densafe.verify import clopper_pearson, simulate, trajectories, verify
 
 
 def test_clopper_pearson_known_values():
@@ -27,53 +24,87 @@ def test_clopper_pearson_known_values():
         clopper_pearson(11, 10)
 
 
-def test_compiled_matches_rollout_engine(sc):
-    g = sc.grid()
-    rng = np.random.default_rng(0)
-    pol = GridPolicy(g, 30 * rng.standard_normal((1,) + g.shape))  # exercises clipping too
-    x0 = sc.supply().sample(30, 1)
-    a = simulate(sc, pol, x0, horizon=0.2, engine="compiled")
-    b = simulate(sc, pol, x0, horizon=0.2, engine="rollout")
-    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
-    # a plain callable (not a GridPolicy) takes the rollout path and agrees too
-    c = simulate(sc, lambda x: pol(x), x0, horizon=0.2)
-    np.testing.assert_allclose(a, c, rtol=1e-9, atol=1e-12)
-    u0 = sc.legacy_controller()
-    a = simulate(sc, u0, x0, horizon=0.5, engine="compiled")
-    b = simulate(sc, lambda x: u0(x), x0, horizon=0.5)
-    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
-    assert np.all(a[:, 2] == 0)  # u0 costs nothing
+def _line_problem(kappa=0.3):
+    """x' = u on R, X_d = {x > 1}, distance 1 - x, cost u^2."""
+    return SafeControlProblem(
+        dynamics=ControlAffine.linear([[0.0]], [[1.0]]), cost=QuadraticCost(R=[[1.0]]),
+        kappa=kappa, u_lo=[-1.0], u_hi=[1.0], danger=lambda x: x[0] > 1.0,
+        supply=TruncatedGaussian([0.0], [0.01], [-0.1], [0.1]), distance=lambda x: 1.0 - x[0])
 
 
-def test_verify_report(sc):
-    g = sc.grid()
-    grid_u0 = GridPolicy(g, sc.legacy_controller()(g.points()))
-    rep = verify(sc, {"grid_u0": grid_u0}, samples=300, seed=1, horizon=10.0)
-    d = rep.to_dict()
-    json.dumps(d)
-    r0 = rep["u0"]
-    assert r0.n_runs == 300 and r0.frac_unsafe >= 0.5 and r0.n_tilt == 0
-    assert r0.closest_approach < -0.02 and r0.mean_cost == 0.0
-    assert r0.frac_reached == 1.0
-    assert 0.5 <= r0.unsafe_upper95 <= 1.0
-    rg = rep["grid_u0"]
-    assert rg.frac_unsafe >= 0.5 and rg.mean_cost > 0  # interpolated u0 differs slightly
+def test_closed_form_line():
+    prob = _line_problem()
+    x0 = np.array([[0.0, 0.5, -0.5]])
+    dt, T = 1e-3, 3.0
+    r = simulate(prob, lambda x: np.full((1, x.shape[1]), 0.5), x0, dt=dt, horizon=T,
+                 grid=Grid([-2.0], [1.6], (10,)), goal=lambda x: x[0] >= 1.4)
+    # x(t) = x0 + t/2 passes 1 at t = 2 (1 - x0): 2 s, 1 s, and 3 s = T (x(T) = 1, not > 1)
+    np.testing.assert_allclose(r.t_unsafe, [2.0, 1.0, -1.0], atol=1.5 * dt)
+    np.testing.assert_array_equal(r.unsafe, [True, True, False])
+    np.testing.assert_allclose(r.final[0], x0[0] + T / 2, atol=1e-9)
+    np.testing.assert_allclose(r.clearance, 1.0 - (x0[0] + T / 2), atol=1e-9)
+    np.testing.assert_array_equal(r.left_grid, [False, True, False])  # 2.0 > 1.6
+    np.testing.assert_array_equal(r.goal, [True, True, False])
+    exact = 0.25 * (1 - math.exp(-prob.kappa * T)) / prob.kappa
+    np.testing.assert_allclose(r.cost, exact, rtol=2 * prob.kappa * dt)  # left Riemann sum
 
 
-def test_verify_validation(sc):
+def test_verify_counts_and_bound():
+    prob = _line_problem()
+    rep = verify(prob, {"slow": lambda x: np.full((1, x.shape[1]), 0.1),
+                        "fast": lambda x: np.full((1, x.shape[1]), 1.0)},
+                 samples=200, seed=3, dt=0.01, horizon=2.0)
+    json.dumps(rep.to_dict())
+    s, f = rep["slow"], rep["fast"]
+    assert s.n_unsafe == 0 and s.unsafe_upper95 == pytest.approx(1 - 0.05 ** (1 / 200))
+    assert f.n_unsafe == 200 and f.frac_unsafe == 1.0
+    # slow ends at x0 + 0.2: clearance = 0.8 - x0, x0 from N(0, 0.01) on [-0.1, 0.1]
+    assert 0.7 - 1e-9 <= s.clearance_worst <= s.clearance_median <= 0.9 + 1e-9
+    assert s.goal_fraction is None
     with pytest.raises(ValueError, match="dt"):
-        verify(sc, sc.legacy_controller(), samples=10, dt=0.01)
+        verify(prob, {}, samples=10, dt=-1.0, horizon=1.0)
     with pytest.raises(ValueError, match="samples"):
-        verify(sc, sc.legacy_controller(), samples=0)
-    with pytest.raises(TypeError, match="policy"):
-        verify(sc, 3, samples=10)
+        verify(prob, {}, samples=0, dt=0.1, horizon=1.0)
+    with pytest.raises(TypeError, match="controllers"):
+        verify(prob, 3, samples=10, dt=0.1, horizon=1.0)
 
 
-@pytest.mark.slow
-def test_verify_full_size_is_fast(sc):
-    import time
+def test_periodic_heading_wraps_on_a_circle():
+    """Constant turn rate w: a circle of radius s/w, closed form; the heading stays wrapped."""
+    par = dubins.Params(speed=1.0, turn_rate_max=1.5)
+    prob = dubins.problem(par)
+    g = Grid([-5.0, -5.0, -np.pi], [5.0, 5.0, np.pi], (5, 5, 8), periodic=[False, False, True])
+    w, T = 1.0, 10.0
+    x0 = np.array([[0.0], [0.0], [0.0]])
+    r = simulate(prob, lambda x: np.full((1, x.shape[1]), w), x0, dt=1e-3, horizon=T, grid=g,
+                 distance=lambda x: np.full(x.shape[1:], 1.0))
+    h = T * w
+    np.testing.assert_allclose(r.final[:, 0], [np.sin(h), 1 - np.cos(h), dubins.wrap_angle(h)],
+                               atol=1e-9)
+    assert -np.pi <= r.final[2, 0] < np.pi and not r.left_grid[0]
+    t, xs, _ = trajectories(prob, lambda x: np.full((1, x.shape[1]), w), x0, dt=1e-2,
+                            horizon=T, grid=g)
+    assert np.all((xs[:, 2] >= -np.pi) & (xs[:, 2] < np.pi))
 
-    t = time.perf_counter()
-    rep = verify(sc, {}, samples=10_000)
-    assert time.perf_counter() - t < 60
-    assert rep["u0"].frac_unsafe > 0.9
+
+def test_compiled_engine_matches_vectorized():
+    par = acc.Params()
+    prob = acc.problem(par)
+    comp = acc.compiled(par)
+    u0 = acc.u0(par)
+    g = Grid([5.0, 0.0], [30.0, 120.0], (26, 31))
+    rng = np.random.default_rng(0)
+    pol = GridPolicy(g, 0.5 * rng.standard_normal((1,) + g.shape))  # exercises clipping
+    x0 = prob.supply.sample(40, 1)
+    kw = dict(dt=0.01, horizon=5.0, grid=g, compiled=comp, nominal=u0,
+              goal=acc.goal(par))
+    for c in (pol, u0):
+        a = simulate(prob, c, x0, engine="compiled", **kw)
+        b = simulate(prob, c, x0, engine="vectorized", **kw)
+        for f in ("clearance", "cost", "final", "t_unsafe"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9)
+        for f in ("unsafe", "start_unsafe", "left_grid", "diverged", "goal"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert np.all(simulate(prob, u0, x0, **kw).cost == 0)  # u0 costs nothing (eq. 26)
+    with pytest.raises(ValueError, match="compiled"):
+        simulate(prob, lambda x: u0(x), x0, engine="compiled", **kw)

@@ -28,15 +28,17 @@ Systems", ACC 2020, Sec. V.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numba
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from densafe.problem import ControlAffine
+from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem, as_input_box
+from densafe.supply import TruncatedGaussian
 
 __all__ = [
     "SegwayParams",
@@ -51,6 +53,17 @@ __all__ = [
     "obstacle_signed_distance",
     "in_danger",
     "sat",
+    "Params",
+    "problem",
+    "u0",
+    "danger",
+    "distance",
+    "goal",
+    "compiled",
+    "check",
+    "figures",
+    "paper_supply",
+    "tip_in_obstacle_probability",
 ]
 
 Array = NDArray[np.float64]
@@ -481,3 +494,318 @@ def in_danger(
     xa = _states(x)
     d = obstacle_signed_distance(xa, obstacle, p)
     return np.asarray((d < margin) | (np.abs(xa[2]) > theta_max - dth))
+
+
+# ====================================================================== the system module
+# What densafe.systems asks of a system (see its docstring): Params, problem, u0, danger,
+# distance, goal, compiled, check, figures.
+
+#: ``[system.params]`` of the Segway: eq. (24)'s constants, eq. (25)'s LQR, eq. (27)'s
+#: danger set and the torque box. Defaults: the shipped scenario's numbers.
+STATE_NAMES = ("s (m)", "v (m/s)", r"$\theta$ (rad)", r"$\dot\theta$ (rad/s)")
+PLOT_AXES = (0, 2)
+GOAL = "final"
+REACH_TOL = 0.1  # m: a run "reaches" s_des when it ends within 0.1 m of it
+KAPPA = 0.5
+X0_OBSTACLE_TOL = 1e-4  # largest phi_+ probability of starting with the tip in the obstacle
+
+
+@dataclass(frozen=True)
+class Params:
+    """The Segway's ``[system.params]`` (Sec. V); every default is the shipped scenario's.
+
+    Attributes
+    ----------
+    model : {"paper", "lagrangian"}
+        Eq. (24) as printed, or the full Lagrangian form.
+    M, m, l, r, J_e, g, L, theta0 : float
+        Constants, see :class:`SegwayParams`.
+    Q : tuple of 4 float
+        Diagonal state weight of eq. (25)'s LQR; ``R`` its input weight.
+    eta, s_des : float
+        Saturation of the position error and the destination (m), eq. (25).
+    obstacle_center, obstacle_radius : the disc of eq. (27) (m).
+    theta_max : float
+        Pitch bound of ``X_d`` (rad), below pi/2.
+    margin : float
+        Grid safety margin (m): on grid nodes the disc grows by it and ``theta_max``
+        shrinks by ``margin / (L + r)``.
+    u_lo, u_hi : float
+        Torque box (N m).
+    """
+
+    model: str = "paper"
+    M: float = 7.912
+    m: float = 44.798
+    l: float = 0.16845
+    r: float = 0.195
+    J_e: float = 3.836
+    g: float = 9.81
+    L: float = 0.75
+    theta0: float = 0.1383
+    Q: tuple[float, ...] = (10.0, 1.0, 1.0, 1.0)
+    R: float = 0.02
+    eta: float = 1.0
+    s_des: float = 1.8
+    obstacle_center: tuple[float, ...] = (0.8, 1.108)
+    obstacle_radius: float = 0.2
+    theta_max: float = 0.35
+    margin: float = 0.0
+    u_lo: float = -40.0
+    u_hi: float = 40.0
+
+    def __post_init__(self) -> None:
+        _check_model(self.model)
+        for k in ("M", "m", "l", "r", "J_e", "g", "L", "R", "eta", "obstacle_radius"):
+            _positive(k, getattr(self, k))
+        for k in ("theta0", "s_des", "u_lo", "u_hi"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+                raise ValueError(f"`{k}` must be a finite number, got {v!r}")
+        Q = np.asarray(self.Q, dtype=float).reshape(-1)
+        if Q.shape != (4,) or np.any(Q < 0) or not np.any(Q > 0) or not np.all(np.isfinite(Q)):
+            raise ValueError(f"`Q` must be 4 non-negative weights, not all zero, got {self.Q!r}")
+        object.__setattr__(self, "Q", tuple(float(q) for q in Q))
+        c = np.asarray(self.obstacle_center, dtype=float).reshape(-1)
+        if c.shape != (2,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"`obstacle_center` must be 2 numbers, got {self.obstacle_center!r}")
+        object.__setattr__(self, "obstacle_center", (float(c[0]), float(c[1])))
+        _positive("theta_max", self.theta_max)
+        if self.theta_max >= np.pi / 2:
+            raise ValueError(f"`theta_max` must be below pi/2, got {self.theta_max!r}")
+        if not (np.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"`margin` must be non-negative, got {self.margin!r}")
+        if not self.u_lo < self.u_hi:
+            raise ValueError(f"`u_lo` must be below `u_hi`, got {self.u_lo} >= {self.u_hi}")
+
+    @property
+    def constants(self) -> SegwayParams:
+        return SegwayParams(M=self.M, m=self.m, l=self.l, r=self.r, J_e=self.J_e, g=self.g,
+                            L=self.L, theta0=self.theta0)
+
+    @property
+    def obstacle(self) -> Obstacle:
+        return Obstacle(center=(self.obstacle_center[0], self.obstacle_center[1]),
+                        radius=self.obstacle_radius)
+
+
+def _positive(name: str, v: object) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not (np.isfinite(v) and v > 0):
+        raise ValueError(f"`{name}` must be a positive number, got {v!r}")
+
+
+def u0(params: Params) -> LegacyController:
+    """The legacy LQR controller of eq. (25), gains from the CARE (never typed in)."""
+    return LegacyController.from_lqr(np.diag(params.Q), [[params.R]], eta=params.eta,
+                                     s_des=params.s_des, params=params.constants,
+                                     model=params.model)
+
+
+def paper_supply() -> TruncatedGaussian:
+    """Sec. V's ``phi_+``: ``N(mu, diag(Sigma))`` on ``X0``, unit intensity."""
+    return TruncatedGaussian(mean=[-1.85, 0.0, 0.0, 0.0], cov=[0.25, 0.01, 1e-4, 4e-4],
+                             lo=[-1.9, -0.1, -0.01, -0.02], hi=[1.8, 0.1, 0.01, 0.02])
+
+
+def distance(params: Params) -> Callable[[Array], Array]:
+    """Signed distance to ``X_d`` (eq. 27), negative inside (m).
+
+    ``min(tip-to-disc distance, (theta_max - |theta|) (L + r))``: the pitch margin is
+    converted to metres by ``L + r``, the tip's lever (the margin's convention).
+    """
+    obs, p, tm = params.obstacle, params.constants, params.theta_max
+
+    def d(x: Array) -> Array:
+        xa = _states(x)
+        return np.minimum(obstacle_signed_distance(xa, obs, p),
+                          (tm - np.abs(xa[2])) * (p.L + p.r))
+
+    return d
+
+
+def danger(params: Params) -> Callable[[Array], NDArray[np.bool_]]:
+    """The exact ``X_d`` of eq. (27): tip in the disc or ``|theta| > theta_max``."""
+    obs, p, tm = params.obstacle, params.constants, params.theta_max
+
+    def inside(x: Array) -> NDArray[np.bool_]:
+        return in_danger(x, obs, tm, params=p)
+
+    return inside
+
+
+def goal(params: Params) -> Callable[[Array], NDArray[np.bool_]]:
+    """Ends within 0.1 m of ``s_des``."""
+
+    def at(x: Array) -> NDArray[np.bool_]:
+        return np.asarray(np.abs(_states(x)[0] - params.s_des) <= REACH_TOL)
+
+    return at
+
+
+def problem(params: Params) -> SafeControlProblem:
+    """The safe control problem (14) of Sec. V: eqs. (24)-(27), ``kappa = 0.5``."""
+    leg = u0(params)
+    obs, p, tm, mg = params.obstacle, params.constants, params.theta_max, params.margin
+    lo, hi = as_input_box([params.u_lo], [params.u_hi])
+
+    def grid_danger(x: Array) -> NDArray[np.bool_]:
+        return in_danger(x, obs, tm, margin=mg, params=p)
+
+    return SafeControlProblem(
+        dynamics=segway_dynamics(p, params.model), cost=QuadraticCost(R=np.eye(1), reference=leg),
+        kappa=KAPPA, u_lo=lo, u_hi=hi, danger=grid_danger, supply=paper_supply(),
+        distance=distance(params) if mg == 0 else None,
+    )
+
+
+# ---------------------------------------------------------------- compiled parts (verify)
+@numba.njit(cache=True)
+def _c_rhs(x, u, p, out):  # type: ignore[no-untyped-def]
+    d0, d1, d2, d3 = _rhs_point(x[0], x[1], x[2], x[3], u[0], p[0], p[1], p[2], p[3], p[4],
+                                p[5], p[6] > 0.5)
+    out[0] = d0
+    out[1] = d1
+    out[2] = d2
+    out[3] = d3
+
+
+@numba.njit(cache=True)
+def _c_u0(x, p, out):  # type: ignore[no-untyped-def]
+    e = x[0] - p[17]  # eq. (25)
+    eta = p[16]
+    if e > eta:
+        e = eta
+    elif e < -eta:
+        e = -eta
+    out[0] = p[12] * e + p[13] * x[1] + p[14] * x[2] + p[15] * x[3]
+
+
+@numba.njit(cache=True)
+def _c_distance(x, p):  # type: ignore[no-untyped-def]
+    s, th = x[0], x[2]
+    r, L, th0 = p[3], p[7], p[8]
+    zx = s + L * np.sin(th + th0) + r * np.cos(th)  # eq. (27)
+    zy = r + L * np.cos(th + th0) - r * np.sin(th)
+    d = np.hypot(zx - p[9], zy - p[10]) - p[11]
+    dt = (p[18] - abs(th)) * (L + r)
+    return d if d < dt else dt
+
+
+def compiled(params: Params) -> Any:
+    """Compiled right-hand side, ``u0`` and distance for the Monte Carlo check."""
+    from densafe.verify import CompiledSystem
+
+    c = params.constants
+    K = u0(params).K
+    p = np.array([c.M, c.m, c.l, c.r, c.J_e, c.g, 1.0 if params.model == "lagrangian" else 0.0,
+                  c.L, c.theta0, *params.obstacle_center, params.obstacle_radius,
+                  *K, params.eta, params.s_des, params.theta_max])
+    return CompiledSystem(rhs=_c_rhs, nominal=_c_u0, distance=_c_distance, p=p)
+
+
+# ---------------------------------------------------------------- scenario cross-checks
+def tip_in_obstacle_probability(supply: TruncatedGaussian, params: Params) -> float:
+    """Probability under the normalized ``phi_+`` that an initial pole tip is in the obstacle.
+
+    The tip depends on ``(s, theta)`` only; at a fixed pitch the tips of all ``s`` lie on
+    a horizontal line that cuts the disc in a chord, i.e. an interval of ``s``. The
+    probability is the truncated-normal ``s`` mass of that interval, averaged over the
+    truncated-normal ``theta`` of ``X0`` (trapezoid rule, 201 pitches, ends included).
+    ``supply`` must have a diagonal covariance.
+    """
+    from scipy import stats
+
+    if not (isinstance(supply, TruncatedGaussian) and supply.diagonal):
+        raise ValueError("`supply` must be a TruncatedGaussian with a diagonal `cov`")
+    sd = np.sqrt(np.diag(supply.cov))
+    mu, lo, hi = supply.mean, supply.lo, supply.hi
+
+    def tn(k: int) -> Any:
+        return stats.truncnorm((lo[k] - mu[k]) / sd[k], (hi[k] - mu[k]) / sd[k], loc=mu[k],
+                               scale=sd[k])
+
+    th = np.linspace(lo[2], hi[2], 201)
+    w = tn(2).pdf(th)
+    w = w / np.trapezoid(w, th)
+    z0 = pole_tip(np.stack([np.zeros_like(th), np.zeros_like(th), th, np.zeros_like(th)]),
+                  params.constants)
+    cx, cy = params.obstacle_center
+    h2 = params.obstacle_radius**2 - (z0[1] - cy) ** 2
+    half = np.sqrt(np.maximum(h2, 0.0))
+    s1 = np.clip(cx - half - z0[0], lo[0], hi[0])
+    s2 = np.clip(cx + half - z0[0], lo[0], hi[0])
+    ps = tn(0)
+    mass = np.where(h2 > 0, ps.cdf(s2) - ps.cdf(s1), 0.0)
+    return float(np.trapezoid(w * mass, th))
+
+
+def check(params: Params, supply: Any, grid: Any) -> None:
+    """The scenario's cross-checks: the obstacle must not cover ``X0`` (probability at most
+    1e-4 under ``phi_+`` that a tip starts inside), ``theta_max`` must exceed ``|theta|``
+    on ``X0``, and ``s_des`` must lie in the grid's ``s`` range."""
+    if not grid.lo[0] <= params.s_des <= grid.hi[0]:
+        raise ValueError(f"`system.params.s_des` must lie in the grid's s range, got "
+                         f"{params.s_des}")
+    if isinstance(supply, TruncatedGaussian):
+        th_abs = max(abs(supply.lo[2]), abs(supply.hi[2]))
+        if params.theta_max <= th_abs:
+            raise ValueError(f"`system.params.theta_max` must exceed |theta| on X0 ({th_abs}), "
+                             f"got {params.theta_max}")
+        if supply.diagonal:
+            prob = tip_in_obstacle_probability(supply, params)
+            if prob > X0_OBSTACLE_TOL:
+                raise ValueError(
+                    f"`system.params.obstacle_center` (with `obstacle_radius`) puts the "
+                    f"obstacle over X0: the pole tip starts inside it with probability "
+                    f"{prob:.3g} under phi_+ (more than {X0_OBSTACLE_TOL:g})")
+
+
+# ---------------------------------------------------------------- Figs. 4 and 6
+def figures(params: Params, runs: Mapping[str, Any], out_dir: Any) -> dict[str, Any]:
+    """Fig. 4 (pole-tip paths past the obstacle) and Fig. 6 (input signals) as matplotlib
+    figures, keyed by file name; ``runs`` as :func:`densafe.app.representative_runs`."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    p = params.constants
+    t = np.asarray(runs["t"])
+    fig4 = Figure(figsize=(11, 4.5), constrained_layout=True)
+    FigureCanvasAgg(fig4)
+    ax = fig4.subplots()
+    c = params.obstacle_center
+    ax.add_patch(Circle((c[0], c[1]), params.obstacle_radius, color="0.35", alpha=0.6,
+                        label="obstacle"))
+    for key, col, name in (("x_u0", "tab:blue", "legacy $u_0$"), ("x_us", "tab:red",
+                                                                   "safe $u^*$")):
+        x = np.asarray(runs[key])  # (T, 4)
+        ok = np.all(np.isfinite(x), axis=1)
+        tip = pole_tip(x[ok].T, p)
+        ax.plot(tip[0], tip[1], ":", color=col, lw=2, label=f"pole tip, {name}")
+        for k in np.linspace(0, ok.sum() - 1, 7).astype(int):
+            s, th = float(x[ok][k, 0]), float(x[ok][k, 2])
+            z = pole_tip(x[ok][k][:, None], p)[:, 0]
+            ax.add_patch(Circle((s, p.r), p.r, fill=False, color=col, alpha=0.35))
+            ax.plot([s, s + 0.5 * np.sin(th)], [p.r, p.r + 0.5 * np.cos(th)], color=col,
+                    alpha=0.35, lw=3)
+            ax.plot([s, z[0]], [p.r, z[1]], color=col, alpha=0.35, lw=1)
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("horizontal position (m)")
+    ax.set_ylabel("height (m)")
+    ax.set_ylim(-0.05, 1.4)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Fig. 4: pole-tip paths past the obstacle")
+
+    fig6 = Figure(figsize=(8, 3.5), constrained_layout=True)
+    FigureCanvasAgg(fig6)
+    ax = fig6.subplots()
+    ax.plot(t, np.asarray(runs["u_star"])[:, 0], color="tab:red", label="safe $u^*$")
+    ax.plot(t, np.asarray(runs["u0_along"])[:, 0], color="tab:blue",
+            label="legacy $u_0(x(t))$")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("torque (N m)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax.set_title("Fig. 6: input signals")
+    return {"fig4_paths.png": fig4, "fig6_inputs.png": fig6}

@@ -2,32 +2,21 @@
 
 ``x' = A x`` with ``A = [[-0.05, 0.6], [-0.6, -0.05]]``, ``phi_+ = N(mu, 0.1 I)``,
 ``mu = (-2, 2)``, ``kappa = 0.15``; ``kappa + div f = 0.05 > 0`` everywhere, so
-Proposition 1 applies. :func:`run_toy` computes ``rho_s`` on a grid over ``[-4, 4]^2`` by
-KDE, by characteristics and by the discrete adjoint, and compares them.
+Proposition 1 applies. ``densafe toy`` computes ``rho_s`` on a grid over ``[-4, 4]^2`` by
+KDE, by characteristics and by the discrete adjoint, and compares them (the runner is
+:func:`densafe.app.run_toy`, ``densafe toy``).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
-
 import numpy as np
 from numpy.typing import NDArray
 
-from densafe.density import (
-    DensityResult,
-    density_adjoint,
-    density_characteristics,
-    density_kde,
-)
 from densafe.grid import Grid
 from densafe.supply import Gaussian
 
 __all__ = ["A_TOY", "MU_TOY", "COV_TOY", "KAPPA_TOY", "toy_closed_loop", "toy_supply",
-           "toy_grid", "toy_divergence", "ToyResult", "run_toy", "compare"]
+           "toy_grid", "toy_divergence", "compare"]
 
 Array = NDArray[np.float64]
 
@@ -37,7 +26,7 @@ COV_TOY = 0.1 * np.eye(2)
 KAPPA_TOY = 0.15
 BOX = 4.0
 
-#: Defaults of :func:`run_toy` (and of ``densafe toy``).
+#: Defaults of :func:`densafe.app.run_toy` (and of ``densafe toy``).
 DEFAULT_SAMPLES = 50_000
 DEFAULT_GRID = 161
 DEFAULT_T_S = 0.04
@@ -68,154 +57,3 @@ def compare(a: Array, b: Array) -> tuple[float, float]:
     l1 = float(np.abs(a - b).sum() / np.abs(b).sum())
     mx = float(np.abs(a - b).max() / np.abs(b).max())
     return l1, mx
-
-
-@dataclass
-class ToyResult:
-    """Everything :func:`run_toy` computed.
-
-    Attributes
-    ----------
-    grid : Grid
-    results : dict of str to DensityResult
-        Keyed ``"kde"``, ``"characteristics"``, ``"adjoint"``.
-    differences : dict of (str, str) to (float, float)
-        ``(a, b) -> (relative L1, relative max)`` of ``a`` against ``b``.
-    expected_mass : float
-        ``Phi_+ / kappa``.
-    npz_path, png_path : Path
-    seconds : float
-        Wall time of the whole run.
-    """
-
-    grid: Grid
-    results: dict[str, DensityResult]
-    differences: dict[tuple[str, str], tuple[float, float]]
-    expected_mass: float
-    npz_path: Path
-    png_path: Path | None
-    seconds: float
-    settings: dict[str, object] = field(default_factory=dict)
-
-    @property
-    def rho_kde(self) -> Array:
-        return self.results["kde"].density
-
-    @property
-    def rho_ode(self) -> Array:
-        return self.results["characteristics"].density
-
-    @property
-    def rho_adjoint(self) -> Array:
-        return self.results["adjoint"].density
-
-    def summary(self) -> str:
-        """A short human-readable report (what ``densafe toy`` prints)."""
-        lines = [f"toy example (Fig. 3): grid {self.grid.shape}, Phi_+/kappa = "
-                 f"{self.expected_mass:.6g}"]
-        for name, r in self.results.items():
-            lines.append(
-                f"  {name:16s} mass {r.total_mass:.6g} ({100 * r.mass_error:+.3f}% vs "
-                f"Phi_+/kappa)  {r.timings.get('total', float('nan')):.2f} s"
-            )
-        for (a, b), (l1, mx) in self.differences.items():
-            lines.append(f"  {a} vs {b}: relative L1 {100 * l1:.3f}%, relative max {100 * mx:.3f}%")
-        png = f" and {self.png_path}" if self.png_path else ""
-        lines.append(f"  wrote {self.npz_path}{png}")
-        lines.append(f"  total {self.seconds:.1f} s")
-        return "\n".join(lines)
-
-
-def _save_npz_atomic(path: Path, **arrays: Array) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)  # type: ignore[arg-type]
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def run_toy(
-    out_dir: str | os.PathLike[str],
-    *,
-    samples: int = DEFAULT_SAMPLES,
-    seed: int | None = 0,
-    grid_n: int = DEFAULT_GRID,
-    bandwidth: float | None = None,
-    t_s: float = DEFAULT_T_S,
-    plot: bool = True,
-    progress: bool = True,
-) -> ToyResult:
-    """Fig. 3: ``rho_s`` of the toy system by KDE, characteristics and the adjoint.
-
-    Parameters
-    ----------
-    out_dir : path
-        Created if missing; receives ``toy.npz`` (keys ``axis_0``, ``axis_1``, ``rho_kde``,
-        ``rho_ode``, ``rho_adjoint``, arrays indexed ``[i, j] = (axis_0[i], axis_1[j])``)
-        and ``toy.png``.
-    samples : int
-        KDE trajectories ``N``.
-    seed : int or None
-        Seed of the KDE's initial states.
-    grid_n : int
-        Nodes per axis.
-    bandwidth : float, optional
-        KDE bandwidth (same on both axes); :func:`~densafe.density.default_bandwidth` if None.
-    t_s : float
-        KDE sampling interval.
-    plot : bool
-        Write ``toy.png``.
-    progress : bool
-        Show a progress bar for the KDE.
-
-    Returns
-    -------
-    ToyResult
-    """
-    if int(grid_n) != grid_n or grid_n < 3:
-        raise ValueError(f"`grid_n` must be an integer >= 3, got {grid_n!r}")
-    if int(samples) != samples or samples < 1:
-        raise ValueError(f"`samples` must be a positive integer, got {samples!r}")
-    t0 = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    grid = toy_grid(int(grid_n))
-    supply = toy_supply()
-    kappa = KAPPA_TOY
-    res: dict[str, DensityResult] = {}
-    res["kde"] = density_kde(
-        grid, toy_closed_loop, None, supply, kappa, n_trajectories=int(samples), t_s=t_s,
-        bandwidth=bandwidth, rng=seed, progress=progress,
-    )
-    res["characteristics"] = density_characteristics(
-        grid, toy_closed_loop, None, supply, kappa, dt=0.05, divergence=toy_divergence,
-    )
-    res["adjoint"] = density_adjoint(grid, toy_closed_loop, None, supply, kappa)
-    ode = res["characteristics"].density
-    diffs = {
-        ("kde", "characteristics"): compare(res["kde"].density, ode),
-        ("adjoint", "characteristics"): compare(res["adjoint"].density, ode),
-        ("kde", "adjoint"): compare(res["kde"].density, res["adjoint"].density),
-    }
-    npz = out / "toy.npz"
-    _save_npz_atomic(
-        npz, axis_0=grid.axes[0], axis_1=grid.axes[1], rho_kde=res["kde"].density,
-        rho_ode=ode, rho_adjoint=res["adjoint"].density,
-    )
-    result = ToyResult(
-        grid=grid, results=res, differences=diffs, expected_mass=supply.total / kappa,
-        npz_path=npz, png_path=None, seconds=0.0,
-        settings={"samples": samples, "seed": seed, "grid_n": grid_n,
-                  "bandwidth": res["kde"].info["bandwidth"].tolist(), "t_s": t_s},
-    )
-    if plot:
-        from densafe.plots import plot_toy
-
-        result.png_path = out / "toy.png"
-        plot_toy(result, result.png_path)
-    result.seconds = time.perf_counter() - t0
-    return result
