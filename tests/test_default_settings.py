@@ -73,7 +73,7 @@ def speed_limit_problem() -> tuple[SafeControlProblem, Grid]:
 
 def test_readme_speed_limit_converges_with_defaults():
     problem, grid = speed_limit_problem()
-    _check(problem, grid, {"n_trajectories": 1000, "t_s": 0.05})
+    _check(problem, grid, {"n_trajectories": 1000, "t_s": 0.02})
 
 
 def test_two_input_integrator_converges_with_defaults():
@@ -128,7 +128,7 @@ def test_scale_free_step_is_unit_invariant():
     """Scaling the cost by 1000 and the supply by 100 changes nothing but the units."""
     problem, grid = speed_limit_problem()
     grid = Grid([-2, -1], [2, 1], (41, 41))
-    opts = {"n_trajectories": 300, "t_s": 0.05}
+    opts = {"n_trajectories": 300, "t_s": 0.02}
     base = synthesize(problem, grid, density_options=opts, progress=False, max_iter=6)
     sup = problem.supply
     scaled = SafeControlProblem(
