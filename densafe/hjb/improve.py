@@ -34,9 +34,10 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numba
 import numpy as np
@@ -46,7 +47,12 @@ from densafe.problem import ControlAffine, Cost, Dynamics, QuadraticCost
 
 __all__ = [
     "AffineQuadraticModel",
+    "CompactField",
+    "CompactModel",
+    "GridWalk",
     "ProbeResult",
+    "hamiltonian_from_value",
+    "improve_compact",
     "improve_affine_quadratic",
     "improve_by_search",
     "improve_model",
@@ -247,24 +253,81 @@ def improve_affine_quadratic(
     return improve_model(model, Dp, Dm, u_lo, u_hi, current)
 
 
-def _best_of(candidates: list[Array], H: Callable[[Array], Array]) -> tuple[Array, Array]:
+def _best_of(candidates: Iterable[Array], H: Callable[[Array], Array]) -> tuple[Array, Array]:
     """Node by node, the candidate input with the smallest ``H`` (the first on ties).
 
-    Non-finite ``H`` counts as ``+inf``. Returns ``(best, H(best))``.
+    ``candidates`` may be a generator: one candidate is alive at a time. Non-finite ``H``
+    counts as ``+inf``. Returns ``(best, H(best))``.
     """
-    best = np.array(candidates[0], dtype=float)
-    best_h = _finite_or_inf(H(candidates[0]))
-    for u in candidates[1:]:
+    it = iter(candidates)
+    first = next(it)
+    best = np.array(first, dtype=float)
+    best_h = _finite_or_inf(H(first))
+    del first
+    for u in it:
         h = _finite_or_inf(H(u))
         better = h < best_h
-        best = np.where(better[None], u, best)
-        best_h = np.where(better, h, best_h)
+        np.copyto(best, u, where=better[None])
+        np.copyto(best_h, h, where=better)
     return best, best_h
 
 
 def _finite_or_inf(h: Array) -> Array:
     h = np.asarray(h, dtype=float)
     return np.where(np.isfinite(h), h, np.inf)
+
+
+@numba.njit(cache=True)
+def _pieces_node(ak, bk, gi, Ri, dp, dm, lo, hi, edges):  # type: ignore[no-untyped-def]
+    """Scalar input, one node: exact minimizer of ``gi w + Ri w^2 + sum_k upwind(ak + bk w)``.
+
+    ``ak, bk, dp, dm`` are ``(n,)``; ``edges`` is scratch of length ``n + 2``.
+    """
+    n = ak.size
+    # breakpoints where some f_k(w) = a_k + b_k w changes sign, clipped, sorted
+    m = 0
+    edges[0] = lo
+    for k in range(n):
+        b = bk[k]
+        if b != 0.0:
+            e = min(max(-ak[k] / b, lo), hi)
+            j = m + 1  # insertion sort into edges[1 : m + 2]
+            while j > 1 and edges[j - 1] > e:
+                edges[j] = edges[j - 1]
+                j -= 1
+            edges[j] = e
+            m += 1
+    edges[m + 1] = hi
+    best_u = lo
+    best_h = np.inf
+    for p in range(m + 1):
+        left = edges[p]
+        right = edges[p + 1]
+        mid = 0.5 * (left + right)
+        slope = gi
+        for k in range(n):
+            if ak[k] + bk[k] * mid > 0.0:  # the sign pattern of this piece
+                slope += bk[k] * dp[k]
+            else:
+                slope += bk[k] * dm[k]
+        # convex piece: the clipped stationary point; linear piece: its two ends
+        n_c = 1 if Ri > 0.0 else 2
+        for c in range(n_c):
+            if Ri > 0.0:
+                u = min(max(-slope / (2.0 * Ri), left), right)
+            else:
+                u = left if c == 0 else right
+            h = gi * u + Ri * u * u
+            for k in range(n):
+                f = ak[k] + bk[k] * u
+                if f > 0.0:
+                    h += f * dp[k]
+                else:
+                    h += f * dm[k]
+            if h < best_h:
+                best_h = h
+                best_u = u
+    return best_u
 
 
 @numba.njit(cache=True)
@@ -275,52 +338,17 @@ def _pieces_kernel(a, b, g, R, Dp, Dm, lo, hi, out):  # type: ignore[no-untyped-
     """
     n, N = a.shape
     edges = np.empty(n + 2)
+    ak = np.empty(n)
+    bk = np.empty(n)
+    dp = np.empty(n)
+    dm = np.empty(n)
     for i in range(N):
-        # breakpoints where some f_k(w) = a_k + b_k w changes sign, clipped, sorted
-        m = 0
-        edges[0] = lo
         for k in range(n):
-            bk = b[k, i]
-            if bk != 0.0:
-                e = min(max(-a[k, i] / bk, lo), hi)
-                j = m + 1  # insertion sort into edges[1 : m + 2]
-                while j > 1 and edges[j - 1] > e:
-                    edges[j] = edges[j - 1]
-                    j -= 1
-                edges[j] = e
-                m += 1
-        edges[m + 1] = hi
-        Ri = R[i]
-        best_u = lo
-        best_h = np.inf
-        for p in range(m + 1):
-            left = edges[p]
-            right = edges[p + 1]
-            mid = 0.5 * (left + right)
-            slope = g[i]
-            for k in range(n):
-                if a[k, i] + b[k, i] * mid > 0.0:  # the sign pattern of this piece
-                    slope += b[k, i] * Dp[k, i]
-                else:
-                    slope += b[k, i] * Dm[k, i]
-            # convex piece: the clipped stationary point; linear piece: its two ends
-            n_c = 1 if Ri > 0.0 else 2
-            for c in range(n_c):
-                if Ri > 0.0:
-                    u = min(max(-slope / (2.0 * Ri), left), right)
-                else:
-                    u = left if c == 0 else right
-                h = g[i] * u + Ri * u * u
-                for k in range(n):
-                    f = a[k, i] + b[k, i] * u
-                    if f > 0.0:
-                        h += f * Dp[k, i]
-                    else:
-                        h += f * Dm[k, i]
-                if h < best_h:
-                    best_h = h
-                    best_u = u
-        out[i] = best_u
+            ak[k] = a[k, i]
+            bk[k] = b[k, i]
+            dp[k] = Dp[k, i]
+            dm[k] = Dm[k, i]
+        out[i] = _pieces_node(ak, bk, g[i], R[i], dp, dm, lo, hi, edges)
 
 
 # ------------------------------------------------------------------------- probing
@@ -442,8 +470,23 @@ def probe_affine_quadratic(
     R = np.zeros((m, m, N))
     scale_F = np.abs(F0).max(axis=1)
     scale_C = float(np.abs(C0).max())
-    defects_F: list[Array] = []  # (n, N) absolute defects of the affine identity
-    defects_C: list[Array] = []  # (N,) absolute defects of the quadratic identity
+    # the largest absolute defect per component of F (and its node) and of C, kept as the
+    # probes go (no full-grid defect arrays are kept)
+    defF = np.full(n, -1.0)
+    nodeF_k = np.zeros(n, dtype=np.int64)
+    defC = [-1.0, 0.0]
+
+    def add_F(d: Array) -> None:
+        k = np.argmax(d, axis=1)
+        v = d[np.arange(n), k]
+        new = v > defF
+        defF[new] = v[new]
+        nodeF_k[new] = k[new]
+
+    def add_C(d: Array) -> None:
+        k = int(np.argmax(d))
+        if d[k] > defC[0]:
+            defC[0], defC[1] = float(d[k]), k
     for j in free:
         rp, rm = ev(unit(j, half[j])), ev(unit(j, -half[j]))
         if isinstance(rp, str):
@@ -454,22 +497,24 @@ def probe_affine_quadratic(
         G[:, j] = (Fp - Fm) / (2 * half[j])
         g[j] = (Cp - Cm) / (2 * half[j])
         R[j, j] = (Cp + Cm - 2 * C0) / (2 * half[j] ** 2)
-        defects_F.append(np.abs(Fp + Fm - 2 * F0))
+        add_F(np.abs(Fp + Fm - 2 * F0))
         scale_F = np.maximum(scale_F, np.maximum(np.abs(Fp).max(axis=1), np.abs(Fm).max(axis=1)))
         scale_C = max(scale_C, float(np.abs(Cp).max()), float(np.abs(Cm).max()))
+        del Fp, Fm, Cp, Cm, rp, rm
     for i, j in itertools.combinations(free, 2):
         w = unit(i, half[i]) + unit(j, half[j])
         r = ev(w)
         if isinstance(r, str):
             return fail(r)
         Fij, Cij = r
-        defects_F.append(np.abs(Fij - F0 - G[:, i] * half[i] - G[:, j] * half[j]))
+        add_F(np.abs(Fij - F0 - G[:, i] * half[i] - G[:, j] * half[j]))
         R[i, j] = R[j, i] = (
             Cij - C0 - g[i] * half[i] - g[j] * half[j] - R[i, i] * half[i] ** 2
             - R[j, j] * half[j] ** 2
         ) / (2 * half[i] * half[j])
         scale_F = np.maximum(scale_F, np.abs(Fij).max(axis=1))
         scale_C = max(scale_C, float(np.abs(Cij).max()))
+        del Fij, Cij, r
     rng = np.random.default_rng(seed)
     for _ in range(samples):
         w = rng.uniform(-1.0, 1.0, (m, N)) * half[:, None]
@@ -477,26 +522,23 @@ def probe_affine_quadratic(
         if isinstance(r, str):
             return fail(r)
         Fs, Cs = r
-        defects_F.append(np.abs(Fs - F0 - np.einsum("kjN,jN->kN", G, w)))
+        add_F(np.abs(Fs - F0 - np.einsum("kjN,jN->kN", G, w)))
         pred = C0 + np.einsum("jN,jN->N", g, w) + np.einsum("iN,ijN,jN->N", w, R, w)
-        defects_C.append(np.abs(Cs - pred))
+        add_C(np.abs(Cs - pred))
         scale_F = np.maximum(scale_F, np.abs(Fs).max(axis=1))
         scale_C = max(scale_C, float(np.abs(Cs).max()))
+        del Fs, Cs, r, pred, w
 
     # relative defects: component k of F against max|F_k|, C against max|C|
     tiny = np.finfo(float).tiny
     dF, nodeF = 0.0, 0
-    for d in defects_F:
-        rel = d / np.maximum(scale_F, tiny)[:, None]
-        k = int(np.argmax(rel))
-        if rel.flat[k] > dF:
-            dF, nodeF = float(rel.flat[k]), k % N
+    relF = defF / np.maximum(scale_F, tiny)
+    if relF.size and float(relF.max()) > 0.0:
+        k = int(np.argmax(relF))
+        dF, nodeF = float(relF[k]), int(nodeF_k[k])
     dC, nodeC = 0.0, 0
-    for d in defects_C:
-        rel = d / max(scale_C, tiny)
-        k = int(np.argmax(rel))
-        if rel[k] > dC:
-            dC, nodeC = float(rel[k]), k
+    if defC[0] > 0.0:
+        dC, nodeC = float(defC[0]) / max(scale_C, tiny), int(defC[1])
     at = _node_text(shape)
     if not dF <= rtol:
         return fail(f"F is not affine in u: relative defect {dF:.2g} > {rtol:g} at node "
@@ -590,14 +632,23 @@ def improve_by_search(
     -------
     ndarray, shape (m, *b)
     """
-    batch = x.shape[1:]
+    return _search(_hamiltonian_of(x, dynamics, cost, Dp, Dm), x.shape[1:], candidates,
+                   current)
+
+
+def _search(H: Callable[[Array], Array], batch: tuple[int, ...], candidates: Array,
+            current: Array | None) -> Array:
+    """:func:`improve_by_search` for any ``H``; the lattice inputs are made one at a time."""
     m = candidates.shape[1]
-    trial: list[Array] = [] if current is None else [np.asarray(current, dtype=float)]
-    trial += [
-        np.ascontiguousarray(np.broadcast_to(c.reshape((m,) + (1,) * len(batch)), (m,) + batch))
-        for c in candidates
-    ]
-    best, _ = _best_of(trial, _hamiltonian_of(x, dynamics, cost, Dp, Dm))
+
+    def trials() -> Iterable[Array]:
+        if current is not None:
+            yield np.asarray(current, dtype=float)
+        for c in candidates:
+            yield np.ascontiguousarray(
+                np.broadcast_to(c.reshape((m,) + (1,) * len(batch)), (m,) + batch))
+
+    best, _ = _best_of(trials(), H)
     return best
 
 
@@ -639,7 +690,13 @@ def refine_search(
     -------
     ndarray, shape (m, *b)
     """
-    H = _hamiltonian_of(x, dynamics, cost, Dp, Dm)
+    return _refine(_hamiltonian_of(x, dynamics, cost, Dp, Dm), start, u_lo, u_hi, step, tol,
+                   sweeps)
+
+
+def _refine(H: Callable[[Array], Array], start: Array, u_lo: Array, u_hi: Array, step: Array,
+            tol: Array, sweeps: int) -> Array:
+    """:func:`refine_search` for any ``H``."""
     u = np.array(start, dtype=float)
     h_u = _finite_or_inf(H(u))
     m = u.shape[0]
@@ -674,3 +731,385 @@ def refine_search(
             u[j] = np.where(better, v, u[j])
             h_u = np.where(better, hv, h_u)
     return u
+
+
+# ------------------------------------------------- fused kernels on V (solve_hjb's path)
+# solve_hjb never forms D^+ V, D^- V: the kernels below take the one-sided differences of
+# V node by node (periodic axes wrap, bounded ones drop the missing neighbour, the same
+# arithmetic as :func:`densafe.hjb.operator.forward_backward_differences`), and read each
+# coefficient of the model from a *compact field*: stored only along the grid axes on which
+# it varies (the Segway's ``G`` depends on theta alone, a typed ``R`` on nothing).
+@dataclass(frozen=True, eq=False)
+class GridWalk:
+    """What the fused kernels need of a grid: shape, strides, periodic flags, spacing.
+
+    Attributes
+    ----------
+    shape, strides : ndarray of int64, shape (d,)
+    periodic : ndarray of bool, shape (d,)
+    spacing : ndarray, shape (d,)
+    """
+
+    shape: NDArray[np.int64]
+    strides: NDArray[np.int64]
+    periodic: NDArray[np.bool_]
+    spacing: Array
+
+    @classmethod
+    def of(cls, grid: Any) -> GridWalk:
+        _, dx, shape, strides, periodic = grid.kernel_constants()
+        return cls(np.ascontiguousarray(shape, dtype=np.int64),
+                   np.ascontiguousarray(strides, dtype=np.int64),
+                   np.ascontiguousarray(periodic, dtype=np.bool_),
+                   np.ascontiguousarray(dx, dtype=float))
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+
+@dataclass(frozen=True, eq=False)
+class CompactField:
+    """A field of ``c`` components on the grid, stored only along the axes it varies on.
+
+    Attributes
+    ----------
+    data : ndarray, shape (c, M)
+        ``M`` the product of the kept axes' lengths (1 for a constant field).
+    delta : ndarray of int64, shape (d,)
+        Change of the flat offset into ``data`` when a C-order walk over the grid carries
+        into axis ``k`` (axis ``k`` advances by one and every later axis resets to 0).
+    """
+
+    data: Array
+    delta: NDArray[np.int64]
+
+    @classmethod
+    def of(cls, values: Array, shape: tuple[int, ...]) -> CompactField:
+        """Compact ``values`` of shape ``(c, *shape)`` (or ``(c, N)``) losslessly.
+
+        An axis is dropped when the field is *exactly* constant along it.
+        """
+        d = len(shape)
+        A = np.asarray(values, dtype=float).reshape((-1,) + tuple(shape))
+        for k in range(d):
+            if A.shape[k + 1] > 1:
+                first = A[(slice(None),) * (k + 1) + (slice(0, 1),)]
+                if np.array_equal(A, np.broadcast_to(first, A.shape)):
+                    A = first
+        cshape = A.shape[1:]
+        st = np.zeros(d, dtype=np.int64)
+        s = 1
+        for k in range(d - 1, -1, -1):
+            if cshape[k] > 1:
+                st[k] = s
+            s *= cshape[k]
+        delta = np.array([st[k] - sum((shape[j] - 1) * st[j] for j in range(k + 1, d))
+                          for k in range(d)], dtype=np.int64)
+        return cls(np.ascontiguousarray(A.reshape(A.shape[0], -1)), delta)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.data.nbytes)
+
+
+@dataclass(frozen=True, eq=False)
+class CompactModel:
+    """The coefficients of an :class:`AffineQuadraticModel` that the exact step needs.
+
+    ``c_0`` is left out (a constant per node does not move the minimizer); every other
+    coefficient is a :class:`CompactField` (``a``: ``n`` components, ``G``: ``n m``, index
+    ``k m + j``; ``g``: ``m``; ``R`` and ``R^{-1}``: ``m^2``, index ``i m + j``).
+    """
+
+    origin: Array
+    a: CompactField
+    G: CompactField
+    g: CompactField
+    R: CompactField
+    R_inv: CompactField | None
+    shape: tuple[int, ...]
+
+    @classmethod
+    def of(cls, model: AffineQuadraticModel) -> CompactModel:
+        n, m, N = model.G.shape
+        shape = model.shape
+        a = CompactField.of(model.a, shape)
+        G = CompactField.of(model.G.reshape(n * m, N), shape)
+        g = CompactField.of(model.g, shape)
+        R = CompactField.of(model.R.reshape(m * m, N), shape)
+        R_inv = None
+        if m > 1:
+            # the inverse of the compacted R equals the compacted inverse (inversion is
+            # node by node), so invert the few distinct matrices only
+            Rc = R.data.reshape(m, m, -1)
+            inv = np.moveaxis(np.linalg.inv(np.moveaxis(Rc, -1, 0)), 0, -1)
+            R_inv = CompactField(np.ascontiguousarray(inv.reshape(m * m, -1)), R.delta)
+        return cls(model.origin, a, G, g, R, R_inv, shape)
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.g.data.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the coefficient fields."""
+        return sum(f.nbytes for f in (self.a, self.G, self.g, self.R, self.R_inv)
+                   if f is not None)
+
+
+@numba.njit(cache=True)
+def _carry(idx, shape):  # type: ignore[no-untyped-def]
+    """Advance the C-order multi-index ``idx``; return the axis the step carried into."""
+    k = shape.size - 1
+    idx[k] += 1
+    while k > 0 and idx[k] == shape[k]:
+        idx[k] = 0
+        k -= 1
+        idx[k] += 1
+    return k
+
+
+@numba.njit(cache=True)
+def _node_diffs(V, i, idx, shape, strides, periodic, dx, dp, dm):  # type: ignore[no-untyped-def]
+    """``D_k^+ V`` and ``D_k^- V`` at flat node ``i`` (multi-index ``idx``) into dp, dm."""
+    vi = V[i]
+    for k in range(shape.size):
+        s = strides[k]
+        nk = shape[k]
+        ik = idx[k]
+        if ik < nk - 1:
+            dp[k] = (V[i + s] - vi) / dx[k]
+        elif periodic[k]:
+            dp[k] = (V[i - (nk - 1) * s] - vi) / dx[k]
+        else:
+            dp[k] = 0.0
+        if ik > 0:
+            dm[k] = (vi - V[i - s]) / dx[k]
+        elif periodic[k]:
+            dm[k] = (vi - V[i + (nk - 1) * s]) / dx[k]
+        else:
+            dm[k] = 0.0
+
+
+@numba.njit(cache=True)
+def _exact1_kernel(V, shape, strides, periodic, dx, a, da, b, db, g, dg, R, dR, lo, hi,
+                   origin, out):  # type: ignore[no-untyped-def]
+    """Scalar input: the exact minimizer of the upwind Hamiltonian at every node, from V.
+
+    ``a, b`` compact ``(n, *)``, ``g, R`` compact ``(1, *)`` with their carry tables
+    ``da, db, dg, dR``; ``lo, hi`` bound ``w = u - origin``. Writes ``u`` into ``out (N,)``.
+    """
+    n = shape.size
+    N = V.size
+    idx = np.zeros(n, dtype=np.int64)
+    edges = np.empty(n + 2)
+    ak = np.empty(n)
+    bk = np.empty(n)
+    dp = np.empty(n)
+    dm = np.empty(n)
+    oa = ob = og = oR = 0
+    for i in range(N):
+        _node_diffs(V, i, idx, shape, strides, periodic, dx, dp, dm)
+        for k in range(n):
+            ak[k] = a[k, oa]
+            bk[k] = b[k, ob]
+        out[i] = _pieces_node(ak, bk, g[0, og], R[0, oR], dp, dm, lo, hi, edges) + origin
+        if i + 1 < N:
+            c = _carry(idx, shape)
+            oa += da[c]
+            ob += db[c]
+            og += dg[c]
+            oR += dR[c]
+    return out
+
+
+@numba.njit(cache=True)
+def _h_model(w, ao, Go, go, Ro, m, dp, dm):  # type: ignore[no-untyped-def]
+    """``H - c_0`` of the affine-quadratic model at one node for input offset ``w (m,)``."""
+    n = dp.size
+    c = 0.0
+    for j in range(m):
+        c += go[j] * w[j]
+    q = 0.0
+    for i in range(m):
+        for j in range(m):
+            q += w[i] * Ro[i * m + j] * w[j]
+    c = c + q
+    s = 0.0
+    for k in range(n):
+        t = 0.0
+        for j in range(m):
+            t += Go[k * m + j] * w[j]
+        f = ao[k] + t
+        s += max(f, 0.0) * dp[k] + min(f, 0.0) * dm[k]
+    h = c + s
+    return h if np.isfinite(h) else np.inf
+
+
+@numba.njit(cache=True)
+def _exactm_kernel(V, shape, strides, periodic, dx, a, da, G, dG, g, dg, R, dR, Ri, dRi,
+                   wlo, whi, origin, current, use_current, out):  # type: ignore[no-untyped-def]
+    """Several inputs: the best of the clipped stationary points of the ``2^n`` sign
+    patterns, the box corners and (``use_current``) the present policy, on the true ``H``
+    (first on ties), at every node, from V. ``current, out`` are ``(m, N)``."""
+    n = shape.size
+    m = wlo.size
+    N = V.size
+    idx = np.zeros(n, dtype=np.int64)
+    dp = np.empty(n)
+    dm = np.empty(n)
+    ao = np.empty(n)
+    Go = np.empty(n * m)
+    go = np.empty(m)
+    Ro = np.empty(m * m)
+    Rio = np.empty(m * m)
+    w = np.empty(m)
+    lin = np.empty(m)
+    best = np.empty(m)
+    oa = oG = og = oR = oRi = 0
+    for i in range(N):
+        _node_diffs(V, i, idx, shape, strides, periodic, dx, dp, dm)
+        for k in range(n):
+            ao[k] = a[k, oa]
+        for e in range(n * m):
+            Go[e] = G[e, oG]
+        for j in range(m):
+            go[j] = g[j, og]
+        for e in range(m * m):
+            Ro[e] = R[e, oR]
+            Rio[e] = Ri[e, oRi]
+        best_h = np.inf
+        first = True
+        if use_current:
+            for j in range(m):
+                best[j] = current[j, i] - origin[j]
+            best_h = _h_model(best, ao, Go, go, Ro, m, dp, dm)
+            first = False
+        for p in range(2**n):
+            for j in range(m):
+                t = 0.0
+                for k in range(n):
+                    Dk = dp[k] if ((p >> (n - 1 - k)) & 1) == 0 else dm[k]
+                    t += Go[k * m + j] * Dk
+                lin[j] = go[j] + t
+            for r in range(m):
+                t = 0.0
+                for j in range(m):
+                    t += Rio[r * m + j] * lin[j]
+                w[r] = min(max(-0.5 * t, wlo[r]), whi[r])
+            h = _h_model(w, ao, Go, go, Ro, m, dp, dm)
+            if first or h < best_h:
+                best_h = h
+                first = False
+                for j in range(m):
+                    best[j] = w[j]
+        for q in range(2**m):
+            for j in range(m):
+                w[j] = wlo[j] if ((q >> (m - 1 - j)) & 1) == 0 else whi[j]
+            h = _h_model(w, ao, Go, go, Ro, m, dp, dm)
+            if h < best_h:
+                best_h = h
+                for j in range(m):
+                    best[j] = w[j]
+        for j in range(m):
+            out[j, i] = best[j] + origin[j]
+        if i + 1 < N:
+            c = _carry(idx, shape)
+            oa += da[c]
+            oG += dG[c]
+            og += dg[c]
+            oR += dR[c]
+            oRi += dRi[c]
+    return out
+
+
+def improve_compact(
+    model: CompactModel,
+    V: Array,
+    walk: GridWalk,
+    u_lo: Array,
+    u_hi: Array,
+    current: Array | None = None,
+) -> Array:
+    """:func:`improve_model` fused with the differences of ``V``: no ``(n, N)`` temporaries.
+
+    The same minimization as :func:`improve_model` (for ``m = 1`` bit for bit; for
+    ``m > 1`` up to the rounding of ``H`` without its constant ``c_0``), with ``D^+ V``,
+    ``D^- V`` taken node by node. Memory: the result only.
+
+    Parameters
+    ----------
+    model : CompactModel
+    V : ndarray, shape grid.shape
+    walk : GridWalk
+        Of the same grid.
+    u_lo, u_hi : ndarray, shape (m,)
+    current : ndarray, shape (m, *grid.shape), optional
+
+    Returns
+    -------
+    ndarray, shape (m, *grid.shape)
+    """
+    shape = tuple(int(k) for k in walk.shape)
+    Vf = np.ascontiguousarray(V, dtype=float).reshape(-1)
+    if Vf.size != walk.size:
+        raise ValueError(f"`V` must have {walk.size} entries, got {Vf.size}")
+    m = model.n_inputs
+    wlo = np.asarray(u_lo, dtype=float) - model.origin
+    whi = np.asarray(u_hi, dtype=float) - model.origin
+    w = (walk.shape, walk.strides, walk.periodic, walk.spacing)
+    if m == 1:
+        out = np.empty(Vf.size)
+        _exact1_kernel(Vf, *w, model.a.data, model.a.delta, model.G.data, model.G.delta,
+                       model.g.data, model.g.delta, model.R.data, model.R.delta,
+                       float(wlo[0]), float(whi[0]), float(model.origin[0]), out)
+        return out.reshape((1,) + shape)
+    assert model.R_inv is not None
+    out2 = np.empty((m, Vf.size))
+    use = current is not None
+    cur = (np.ascontiguousarray(current, dtype=float).reshape(m, -1) if use
+           else np.empty((m, 0)))
+    _exactm_kernel(Vf, *w, model.a.data, model.a.delta, model.G.data, model.G.delta,
+                   model.g.data, model.g.delta, model.R.data, model.R.delta,
+                   model.R_inv.data, model.R_inv.delta, np.ascontiguousarray(wlo),
+                   np.ascontiguousarray(whi), np.ascontiguousarray(model.origin), cur, use,
+                   out2)
+    return out2.reshape((m,) + shape)
+
+
+@numba.njit(cache=True)
+def _upwind_h_kernel(c, f, V, shape, strides, periodic, dx, out):  # type: ignore[no-untyped-def]
+    """``c + sum_k max(f_k,0) D_k^+ V + min(f_k,0) D_k^- V``, non-finite as ``+inf``."""
+    n = shape.size
+    N = V.size
+    idx = np.zeros(n, dtype=np.int64)
+    dp = np.empty(n)
+    dm = np.empty(n)
+    for i in range(N):
+        _node_diffs(V, i, idx, shape, strides, periodic, dx, dp, dm)
+        s = np.maximum(f[0, i], 0.0) * dp[0] + np.minimum(f[0, i], 0.0) * dm[0]
+        for k in range(1, n):
+            s += np.maximum(f[k, i], 0.0) * dp[k] + np.minimum(f[k, i], 0.0) * dm[k]
+        h = c[i] + s
+        out[i] = h if np.isfinite(h) else np.inf
+        if i + 1 < N:
+            _carry(idx, shape)
+    return out
+
+
+def hamiltonian_from_value(
+    x: Array, dynamics: Dynamics, cost: Cost, V: Array, walk: GridWalk
+) -> Callable[[Array], Array]:
+    """``u -> H(u)`` (non-finite as ``+inf``) on the grid nodes ``x``, differences of ``V``
+    taken inside one compiled loop (no ``D^+ V``, ``D^- V`` arrays)."""
+    Vf = np.ascontiguousarray(V, dtype=float).reshape(-1)
+    n = x.shape[0]
+    w = (walk.shape, walk.strides, walk.periodic, walk.spacing)
+
+    def H(u: Array) -> Array:
+        c = np.ascontiguousarray(np.asarray(cost(x, u), dtype=float).reshape(-1))
+        f = np.ascontiguousarray(np.asarray(dynamics(x, u), dtype=float).reshape(n, -1))
+        return _upwind_h_kernel(c, f, Vf, *w, np.empty(Vf.size)).reshape(x.shape[1:])
+
+    return H

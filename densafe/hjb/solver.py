@@ -11,6 +11,35 @@ minimization of the upwind Hamiltonian (:mod:`densafe.hjb.improve`): exact where
 dynamics are affine and the cost quadratic in the input (typed, or detected by probing
 plain callables), else a lattice search refined by golden-section search.
 
+Memory budget
+-------------
+Bytes per grid node (``N`` nodes, ``n`` state axes, ``m`` inputs; float64 unless said),
+what :func:`solve_hjb` itself holds while a linear solve runs (the peak phase):
+
+=====================  ==========  ==================================================
+array                  B/node      notes
+=====================  ==========  ==================================================
+``pen``                8           ``sigma 1_Xd`` (:func:`penalty_field`)
+``rhs``                8           ``C_u + sigma 1_Xd``, one buffer refilled per policy
+``V``                  8           the previous value (warm start); the solver's result
+                                   is the linear solver's
+``u``                  ``8 m``     the present policy
+exact model            ``~8 m``    :class:`~densafe.hjb.improve.CompactModel`: each
+                                   coefficient only along the axes it varies on (Segway:
+                                   ``g`` full, ``a`` without ``s``, ``G`` theta only, ``R``
+                                   one number); ``c_0`` is not kept
+=====================  ==========  ==================================================
+
+About ``24 + 16 m`` B/node in all (measured 57 on the Segway, m = 1:
+``tests/test_scaling_memory.py``). Transient, and never alive together with the linear
+solver's tables: the node coordinates ``x`` (``8 n``), the drift ``F(x, u)`` (``8 n``,
+dropped once assembled) and whatever the callables allocate, per policy; ``u_new``
+(``8 m``) in the improvement, which takes the differences of ``V`` node by node in one
+compiled loop (no ``(n, N)`` arrays, :func:`~densafe.hjb.improve.improve_compact`); the
+full model once at set-up (``AffineQuadraticModel``, about ``8 (2n + nm + m + m^2 + 2)``).
+The linear solver's own tables (stencil table ``8 (2n+1)``, its ``valid`` mask
+``2n+1`` bytes, ILU(0) factors, Krylov vectors) are listed in :mod:`densafe.hjb.linsolve`.
+
 References
 ----------
 R. A. Howard, *Dynamic Programming and Markov Processes*, MIT Press, 1960.
@@ -25,17 +54,21 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
 from densafe.hjb.improve import (
     AffineQuadraticModel,
-    improve_by_search,
-    improve_model,
+    CompactModel,
+    GridWalk,
+    _refine,
+    _search,
+    hamiltonian_from_value,
+    improve_compact,
     input_lattice,
     probe_affine_quadratic,
-    refine_search,
 )
 from densafe.hjb.linsolve import (
     LinearSolveInfo,
@@ -43,7 +76,7 @@ from densafe.hjb.linsolve import (
     StencilSystem,
     solve_linear,
 )
-from densafe.hjb.operator import UpwindStencil, forward_backward_differences
+from densafe.hjb.operator import UpwindStencil
 from densafe.problem import ControlAffine, Cost, Dynamics, QuadraticCost, as_input_box
 
 __all__ = [
@@ -297,19 +330,81 @@ class _Evaluator:
     def system(self, drift: Array) -> StencilSystem:
         return StencilSystem.from_drift(self.stencil, drift, self.kappa)
 
+    def assemble(self, drift: Array) -> tuple[StencilSystem, float]:
+        """The system of ``drift`` and the seconds it took (the caller may drop ``drift``)."""
+        t0 = time.perf_counter()
+        sysm = self.system(drift)
+        return sysm, time.perf_counter() - t0
+
+    def solve_system(
+        self, sysm: StencilSystem, rhs: Array, V0: Array | None, rtol: float | None = None
+    ) -> tuple[Array, LinearSolveInfo, float]:
+        """``V, info, solve seconds``; solver errors propagate."""
+        t0 = time.perf_counter()
+        V, info = solve_linear(
+            sysm, rhs.reshape(-1), x0=None if V0 is None else V0.reshape(-1),
+            settings=self.linear, rtol=rtol,
+        )
+        return V.reshape(self.grid.shape), info, time.perf_counter() - t0
+
     def solve(
         self, drift: Array, rhs: Array, V0: Array | None, rtol: float | None = None
     ) -> tuple[Array, LinearSolveInfo, float, float]:
         """``V, info, assembly seconds, solve seconds``; solver errors propagate."""
-        t0 = time.perf_counter()
-        sysm = self.system(drift)
-        t1 = time.perf_counter()
-        V, info = solve_linear(
-            sysm, rhs.ravel(), x0=None if V0 is None else V0.ravel(), settings=self.linear,
-            rtol=rtol,
-        )
-        t2 = time.perf_counter()
-        return V.reshape(self.grid.shape), info, t1 - t0, t2 - t1
+        sysm, ta = self.assemble(drift)
+        V, info, tl = self.solve_system(sysm, rhs, V0, rtol)
+        return V, info, ta, tl
+
+
+@numba.njit(cache=True)
+def _max_abs(a):  # type: ignore[no-untyped-def]
+    """``max |a|`` over a flat array, with no temporary (0 for an empty one)."""
+    best = 0.0
+    for i in range(a.size):
+        v = abs(a[i])
+        if v > best:
+            best = v
+    return best
+
+
+@numba.njit(cache=True)
+def _max_abs_diff(a, b):  # type: ignore[no-untyped-def]
+    """``max |a - b|`` over flat arrays of equal size, with no temporary."""
+    best = 0.0
+    for i in range(a.size):
+        v = abs(a[i] - b[i])
+        if v > best:
+            best = v
+    return best
+
+
+@numba.njit(cache=True)
+def _max_scaled_change(a, b, span):  # type: ignore[no-untyped-def]
+    """``max_{j,i} |a[j, i] - b[j, i]| / span[j]`` for ``(m, N)`` arrays, no temporary."""
+    best = 0.0
+    for j in range(a.shape[0]):
+        for i in range(a.shape[1]):
+            v = abs(a[j, i] - b[j, i]) / span[j]
+            if v > best:
+                best = v
+    return best
+
+
+def _flat(a: Array, rows: int | None = None) -> Array:
+    a = np.ascontiguousarray(a, dtype=float)
+    return a.reshape(-1) if rows is None else a.reshape(rows, -1)
+
+
+def _closed_loop(
+    grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array
+) -> Array:
+    """Drift ``F(x, u)`` (returned, ``(n, *grid.shape)``) and ``C(x, u) + sigma 1_Xd``
+    (written into ``rhs``), from node coordinates made for the call and dropped after."""
+    x = grid.points()
+    f, c = _eval_fields(grid, x, dynamics, cost, u)
+    del x
+    np.add(c, pen, out=rhs)
+    return f
 
 
 def evaluate_policy(
@@ -352,13 +447,16 @@ def evaluate_policy(
         raise ValueError(f"`policy` must have shape (m, *{grid.shape}), got {u.shape}")
     lin = linear or LinearSolverSettings()
     pen = penalty_field(grid, sigma, danger)
-    x = grid.points()
-    f, c = _eval_fields(grid, x, dynamics, cost, u)
-    ev = _Evaluator(grid, k, lin)
     V0 = None if initial_value is None else np.asarray(initial_value, dtype=float)
     if V0 is not None and V0.shape != grid.shape:
         raise ValueError(f"`initial_value` must have shape {grid.shape}, got {V0.shape}")
-    V, info, _, _ = ev.solve(f, c + pen, V0)
+    rhs = np.empty(grid.shape)
+    f = _closed_loop(grid, dynamics, cost, u, pen, rhs)
+    del pen
+    ev = _Evaluator(grid, k, lin)
+    sysm, _ = ev.assemble(f)
+    del f
+    V, info, _ = ev.solve_system(sysm, rhs, V0)
     if not (info.converged and np.all(np.isfinite(V))):
         raise PolicyEvaluationError(V, info, lin.rtol)
     return V
@@ -371,24 +469,31 @@ class _Improver:
     detail: str
     resolution: float  # the policy change, relative to the input range, it cannot resolve
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
+    def improve(self, V: Array, current: Array | None) -> Array:
         raise NotImplementedError
 
 
 class _ExactImprover(_Improver):
-    def __init__(self, model: AffineQuadraticModel, lo: Array, hi: Array, name: str,
-                 detail: str) -> None:
-        self.model, self.lo, self.hi = model, lo, hi
+    """The exact affine-quadratic step, fused with the differences of V (compact model)."""
+
+    def __init__(self, grid: Grid, model: AffineQuadraticModel, lo: Array, hi: Array,
+                 name: str, detail: str) -> None:
+        self.model = CompactModel.of(model)  # the full model is dropped by the caller
+        self.walk = GridWalk.of(grid)
+        self.lo, self.hi = lo, hi
         self.name, self.detail, self.resolution = name, detail, 0.0
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
-        return improve_model(self.model, Dp, Dm, self.lo, self.hi, current)
+    def improve(self, V: Array, current: Array | None) -> Array:
+        return improve_compact(self.model, V, self.walk, self.lo, self.hi, current)
 
 
 class _SearchImprover(_Improver):
-    def __init__(self, x: Array, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array,
+    """Lattice search, then golden-section refinement, on ``H`` from V (compiled loop)."""
+
+    def __init__(self, grid: Grid, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array,
                  n_candidates: int, refine_tol: float | None, detail: str) -> None:
-        self.x, self.dynamics, self.cost, self.lo, self.hi = x, dynamics, cost, lo, hi
+        self.grid, self.dynamics, self.cost, self.lo, self.hi = grid, dynamics, cost, lo, hi
+        self.walk = GridWalk.of(grid)
         self.candidates = input_lattice(lo, hi, n_candidates)
         span = hi - lo
         self.step = span / (n_candidates - 1)
@@ -401,17 +506,18 @@ class _SearchImprover(_Improver):
             else f"; {lat}, golden-section refinement to {refine_tol:.2g} of the input range"
         )
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
-        u = improve_by_search(self.x, self.dynamics, self.cost, Dp, Dm, self.candidates, current)
+    def improve(self, V: Array, current: Array | None) -> Array:
+        x = self.grid.points()
+        H = hamiltonian_from_value(x, self.dynamics, self.cost, V, self.walk)
+        u = _search(H, self.grid.shape, self.candidates, current)
         if self.tol is None:
             return u
         m = self.lo.size
-        return refine_search(self.x, self.dynamics, self.cost, Dp, Dm, u, self.lo, self.hi,
-                             self.step, self.tol, sweeps=1 if m == 1 else 2)
+        return _refine(H, u, self.lo, self.hi, self.step, self.tol, 1 if m == 1 else 2)
 
 
 def _choose_improver(
-    grid: Grid, x: Array, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array, st: HJBSettings
+    grid: Grid, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array, st: HJBSettings
 ) -> _Improver:
     m = lo.size
     typed = isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
@@ -419,15 +525,19 @@ def _choose_improver(
         raise ValueError(f"`cost.R` is {cost.n_inputs}x{cost.n_inputs} but the box has {m} inputs")
     why = "improvement='search' requested"
     if st.improvement != "search":
+        x = grid.points()
         if typed:
             assert isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
             model = AffineQuadraticModel.from_typed(x, dynamics, cost, lo, hi)
-            return _ExactImprover(model, lo, hi, "typed-exact",
+            del x
+            return _ExactImprover(grid, model, lo, hi, "typed-exact",
                                   "ControlAffine dynamics and a QuadraticCost")
         probe = probe_affine_quadratic(x, dynamics, cost, lo, hi, rtol=st.probe_rtol,
                                        samples=st.probe_samples)
+        del x
         if probe.model is not None:
-            return _ExactImprover(probe.model, lo, hi, "probed-exact", "probed: " + probe.message)
+            return _ExactImprover(grid, probe.model, lo, hi, "probed-exact",
+                                  "probed: " + probe.message)
         if st.improvement == "exact":
             raise ValueError(
                 f"`settings.improvement='exact'` needs dynamics affine and a cost quadratic "
@@ -437,7 +547,7 @@ def _choose_improver(
     tol = st.refine_tol
     if tol is None:
         tol = 0.01 * float(np.min(grid.spacing / (grid.hi - grid.lo)))
-    return _SearchImprover(x, dynamics, cost, lo, hi, st.n_candidates,
+    return _SearchImprover(grid, dynamics, cost, lo, hi, st.n_candidates,
                            tol if st.refine else None, why)
 
 
@@ -526,7 +636,6 @@ def solve_hjb(
     if not callable(cost):
         raise ValueError("`cost` must be callable as C(x, u)")
     pen = penalty_field(grid, sigma, danger)
-    x = grid.points()
     V = None if initial_value is None else np.asarray(initial_value, dtype=float)
     if V is not None and (V.shape != grid.shape or not np.all(np.isfinite(V))):
         raise ValueError(f"`initial_value` must be finite with shape {grid.shape}")
@@ -542,26 +651,25 @@ def solve_hjb(
     # validate the callables' shapes and values once, before any minimization or solve
     probe = np.broadcast_to(np.clip(0.0, lo, hi).reshape((m,) + (1,) * grid.ndim),
                             (m,) + grid.shape)
+    x = grid.points()
     _eval_fields(grid, x, dynamics, cost, np.ascontiguousarray(probe))
+    del x
     t0 = time.perf_counter()
-    improver = _choose_improver(grid, x, dynamics, cost, lo, hi, st)
+    improver = _choose_improver(grid, dynamics, cost, lo, hi, st)
     t_imp = time.perf_counter() - t0
-
-    def improve(Vf: Array, current: Array | None) -> Array:
-        Dp, Dm = forward_backward_differences(grid, Vf)
-        return improver.improve(Dp, Dm, current)
 
     if u_init is not None:
         bshape = (m,) + (1,) * grid.ndim
         u = np.clip(u_init, lo.reshape(bshape), hi.reshape(bshape))
     else:
         t0 = time.perf_counter()
-        u = improve(np.zeros(grid.shape) if V is None else V, None)
+        u = improver.improve(np.zeros(grid.shape) if V is None else V, None)
         t_imp += time.perf_counter() - t0
-    f, c = _eval_fields(grid, x, dynamics, cost, u)
+    rhs = np.empty(grid.shape)  # C_u + sigma 1_Xd, refilled for every policy
+    f: Array | None = _closed_loop(grid, dynamics, cost, u, pen, rhs)
 
     ev = _Evaluator(grid, k, st.linear)
-    span = np.maximum(hi - lo, 1e-300).reshape((m,) + (1,) * grid.ndim)
+    span = np.ascontiguousarray(np.maximum(hi - lo, 1e-300))
     pol_tol = max(st.policy_tol, improver.resolution)
     res_hist: list[float] = []
     lin_its: list[int] = []
@@ -571,6 +679,7 @@ def solve_hjb(
     converged = False
     lin_ok = False
     info: LinearSolveInfo | None = None
+    sysm: StencilSystem | None = None
     rel_change = 1.0
     it = 0
     message = f"policy iteration stopped at max_iter={st.max_iter} before converging"
@@ -580,7 +689,12 @@ def solve_hjb(
         if st.inexact:
             rtol = max(rtol, min(1e-3, 0.1 * rel_change))
         try:
-            V_new, info, ta, tl = ev.solve(f, c + pen, V, rtol)
+            if f is not None:  # a new policy: assemble, then drop the drift
+                sysm, ta = ev.assemble(f)
+                f = None
+                t_asm += ta
+            assert sysm is not None
+            V_new, info, tl = ev.solve_system(sysm, rhs, V, rtol)
         except Exception as err:
             err.add_note(f"densafe.solve_hjb: in policy evaluation {it} on a grid of "
                          f"{grid.size} nodes (linear rtol {rtol:.1e})")
@@ -590,23 +704,23 @@ def solve_hjb(
                 f"solve_hjb: policy evaluation {it}: the linear solver ({info.method}) "
                 f"returned non-finite values (relative residual {info.residual:.3e})"
             )
-        t_asm += ta
         t_lin += tl
         res_hist.append(info.residual)
         lin_its.append(info.iterations)
         # the evaluation counts as exact only when solved to the full tolerance
         lin_ok = bool(info.converged and rtol <= st.linear.rtol)
-        scale = max(1.0, float(np.max(np.abs(V_new))))
-        dV = float(np.max(np.abs(V_new - V))) if V is not None else float("inf")
+        scale = max(1.0, float(_max_abs(_flat(V_new))))
+        dV = float(_max_abs_diff(_flat(V_new), _flat(V))) if V is not None else float("inf")
         dV_hist.append(dV)
         rel_change = dV / scale if np.isfinite(dV) else 1.0
         V = V_new
+        del V_new
         if callback is not None:
             callback(it, V, u)
         t0 = time.perf_counter()
-        u_new = improve(V, u)
+        u_new = improver.improve(V, u)
         t_imp += time.perf_counter() - t0
-        du = float(np.max(np.abs(u_new - u) / span))
+        du = float(_max_scaled_change(_flat(u_new, m), _flat(u, m), span))
         du_hist.append(du)
         if du <= pol_tol and lin_ok:
             # the greedy policy of V is the policy V was computed for: a fixed point
@@ -621,9 +735,13 @@ def solve_hjb(
             # policy settled: solve the next evaluation to full accuracy, warm-started
             rel_change = 0.0
             if not lin_ok:
-                continue  # same policy: keep u, the next solve continues from V
+                del u_new
+                continue  # same policy, same system: the next solve continues from V
         u = u_new
-        f, c = _eval_fields(grid, x, dynamics, cost, u)
+        del u_new
+        sysm = None  # free the old system (and its preconditioner) before the callables run
+        f = _closed_loop(grid, dynamics, cost, u, pen, rhs)
+    del sysm, f
     assert V is not None and info is not None
     if not converged and not lin_ok:
         why = (
