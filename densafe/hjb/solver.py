@@ -53,6 +53,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numba
 import numpy as np
@@ -138,6 +139,15 @@ class HJBSettings:
         Tolerance of the probe's affine/quadratic identities, relative to the values' scale.
     probe_samples : int
         Random inputs per node with which the probe checks the identities.
+    multilevel : bool
+        Nested iteration for a cold start (no ``initial_value`` or ``initial_policy``) on a
+        grid of at least ``multilevel_min_nodes`` nodes: solve the same problem on the grid
+        with every axis coarsened by two (recursively), and start the fine policy
+        iteration from the interpolated coarse value and policy. Policy iteration converges
+        to the same fixed point from any start, so only the work changes: the fine grid
+        needs a few evaluations instead of the 15-20 of a cold start.
+    multilevel_min_nodes : int
+        Smallest grid that is solved by coarsening first.
     """
 
     max_iter: int = 50
@@ -151,6 +161,8 @@ class HJBSettings:
     refine_tol: float | None = None
     probe_rtol: float = 1e-8
     probe_samples: int = 4
+    multilevel: bool = True
+    multilevel_min_nodes: int = 100_000
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -220,6 +232,11 @@ class HJBSolution:
         ``"search"`` (lattice and refinement) or ``"lattice"`` (no refinement).
     improvement_detail : str
         Why that path: the probe's verdict, the lattice and the refinement tolerance.
+    levels : list of dict
+        The coarse solves of a multilevel cold start (``shape``, ``iterations``,
+        ``seconds``), coarsest first; empty without one. Their time is in
+        ``timings["coarse"]`` and ``timings["total"]``; ``iterations`` counts the fine
+        grid's evaluations only.
     """
 
     grid: Grid
@@ -237,6 +254,7 @@ class HJBSolution:
     linear_residual: float = float("nan")
     improvement: str = ""
     improvement_detail: str = ""
+    levels: list[dict[str, Any]] = field(default_factory=list)
 
 
 class PolicyEvaluationError(RuntimeError):
@@ -654,6 +672,26 @@ def solve_hjb(
     x = grid.points()
     _eval_fields(grid, x, dynamics, cost, np.ascontiguousarray(probe))
     del x
+    levels: list[dict[str, Any]] = []
+    t_coarse = 0.0
+    coarse = _coarser(grid) if (st.multilevel and V is None and u_init is None
+                                and grid.size >= st.multilevel_min_nodes) else None
+    if coarse is not None:
+        t0 = time.perf_counter()
+        pen_c = np.maximum(grid.interpolate(pen, coarse.points()), 0.0)
+        sol_c = solve_hjb(coarse, dynamics=dynamics, cost=cost, kappa=k, u_lo=lo, u_hi=hi,
+                          sigma=pen_c, settings=st)
+        del pen_c
+        xf = grid.points()
+        V = coarse.interpolate(sol_c.value, xf)
+        u_init = coarse.interpolate(sol_c.policy, xf)
+        del xf
+        t_coarse = time.perf_counter() - t0
+        levels = sol_c.levels + [{"shape": list(coarse.shape), "iterations": sol_c.iterations,
+                                  "converged": sol_c.converged,
+                                  "seconds": sol_c.timings["total"] - sol_c.timings.get(
+                                      "coarse", 0.0)}]
+        del sol_c
     t0 = time.perf_counter()
     improver = _choose_improver(grid, dynamics, cost, lo, hi, st)
     t_imp = time.perf_counter() - t0
@@ -765,9 +803,23 @@ def solve_hjb(
         value_change=dV_hist,
         policy_change=du_hist,
         linear_iterations=lin_its,
-        timings={"assembly": t_asm, "linear": t_lin, "improvement": t_imp, "total": total},
+        timings={"assembly": t_asm, "linear": t_lin, "improvement": t_imp,
+                 "coarse": t_coarse, "total": total},
         linear_converged=lin_ok,
         linear_residual=float(info.residual),
         improvement=improver.name,
         improvement_detail=improver.detail,
+        levels=levels,
     )
+
+
+def _coarser(grid: Grid) -> Grid | None:
+    """The grid with every axis of at least 9 nodes coarsened by two (None if none is).
+
+    A bounded axis of ``n`` nodes gets ``(n + 1) // 2`` (its odd-indexed nodes dropped when
+    ``n`` is odd); a periodic one ``n // 2`` (rounded up). Short axes are kept.
+    """
+    shape = [n if n < 9 else (n + 1) // 2 for n in grid.shape]
+    if tuple(shape) == grid.shape:
+        return None
+    return Grid(grid.lo, grid.hi, shape, periodic=grid.periodic)
