@@ -374,3 +374,21 @@ def test_linear_solver_errors_propagate_with_context(monkeypatch):
     with pytest.raises(RuntimeError, match="diverged") as exc:
         _lqr_61(max_iter=3)
     assert any("policy evaluation 1" in note for note in exc.value.__notes__)
+
+
+def test_multilevel_cold_start_reaches_the_same_fixed_point():
+    """Nested iteration changes the work, not the answer (policy iteration's fixed point)."""
+    from densafe.hjb import HJBSettings
+
+    grid = Grid([-2, -2], [2, 2], (121, 121))
+    F = ControlAffine.linear([[0, 1], [0, 0]], [[0], [1]])
+    C = QuadraticCost.lqr(np.eye(2), [[1.0]])
+    kw = dict(dynamics=F, cost=C, kappa=0.1, u_lo=[-3.0], u_hi=[3.0])
+    cold = solve_hjb(grid, settings=HJBSettings(multilevel=False), **kw)
+    ml = solve_hjb(grid, settings=HJBSettings(multilevel_min_nodes=2000), **kw)
+    assert cold.converged and ml.converged
+    assert [lv["shape"] for lv in ml.levels] == [[31, 31], [61, 61]]
+    assert not cold.levels and ml.timings["coarse"] > 0
+    # both stop at policy_tol (1e-6 of the input range): values agree to that order
+    np.testing.assert_allclose(ml.value, cold.value, rtol=0, atol=1e-6 * np.abs(cold.value).max())
+    np.testing.assert_allclose(ml.policy, cold.policy, atol=1e-4 * 6)
