@@ -31,8 +31,47 @@ Methods (``LinearSolverSettings.method``):
     (pivots replaced by diagonals) estimate of
     ``||L D~^{-1} U - (that product restricted to the pattern)||``, the ILU(0) error
     matrix (Saad 2003, sec. 10.3).
+    With ``preconditioner="mg"`` BiCGSTAB is right-preconditioned by one cycle of an
+    aggregation (geometric) multigrid (:class:`_Multigrid`): level ``l + 1`` pairs the
+    nodes of level ``l`` along every axis with at least 6 nodes (semicoarsening of the
+    short axes), its matrix is the Galerkin product ``P^T A P`` with the piecewise-constant
+    ``P``, which for the upwind operator is the upwind operator of the coarse grid with the
+    face-averaged drift, again a (2n+1)-point M-matrix (so the same stencil kernels, ILU(0)
+    and seam list serve every level); smoothing is ILU(0) in each level's chosen
+    reflection, the coarsest level (at most ``mg_coarsest`` nodes) is solved by SuperLU.
+    Its iteration count grows far less under refinement than ILU(0)'s (2-D rotating flow,
+    65^2 ... 513^2: W-cycle 7, 9, 10, 13 against ILU(0) 34, 67, 124, 249,
+    ``tests/test_multilevel.py``), but one iteration costs about 3-4 ILU(0) iterations,
+    and on the Segway closed loop of ``u0`` ILU(0) grows only 27 -> 42 -> 36 iterations
+    from 148k to 2.3M nodes: there ILU(0) stays faster (``benchmarks/linear_scaling.py``),
+    so it stays the default.
 ``"direct"``
     SciPy's sparse LU (SuperLU), for small grids.
+
+**Memory budget** (bytes per node, ``n`` axes, 4-D numbers in brackets; measured by
+:meth:`StencilSystem.nbytes` and the peak RSS in ``benchmarks/linear_scaling.py``):
+
+=============================  =====================  ======================================
+array                          bytes/node             note
+=============================  =====================  ======================================
+``S`` slot table               ``8 (2n+1)`` [72]      the matrix; built in one compiled pass
+                                                      from the drift, no temporaries
+``Lh``, ``Uh`` (ILU(0))        ``16 n`` [64]          unit-triangular factors, float64
+``dinv``, ``c`` (ILU(0))       16                     the pivots ``D~ = 1/dinv`` are not kept
+``diagonal``                   0 (8 with Jacobi)      a copy made on first use only
+seam list ``W``                ~0                     boundary faces of periodic axes only
+BiCGSTAB vectors               ~``8 x 13`` [104]      transient: x, r, rhat, p, v, s, t, two
+                                                      sweep buffers, b^, the true residual
+multigrid (``"mg"`` only)      ~``0.3 (S + ILU)``     coarse levels (<= 1/2 of the fine grid
+                                                      each), two work vectors per level
+=============================  =====================  ======================================
+
+In all, about 152 B/node of tables [4-D] held while the solve runs (168 before the
+pivots and the diagonal copy went), plus about 100 B/node of transient Krylov vectors;
+measured peak RSS increase of one cold solve at 2.3M nodes: see the benchmark. What could
+go next: ``Lh``/``Uh``/``c`` in float32 (-40 B/node; the preconditioner need not be exact,
+the true-residual test keeps the answer honest), and ``c`` recomputed from ``S`` and
+``dinv`` on the fly (-8).
 
 **Periodic axes.** On a periodic axis the neighbours across the seam are not at the fixed
 slot offsets. Those couplings (only on the boundary faces of periodic axes) are held as a
@@ -86,7 +125,8 @@ __all__ = [
 Array = NDArray[np.float64]
 
 METHODS = ("bicgstab", "direct")
-PRECONDITIONERS = ("ilu0", "jacobi")
+PRECONDITIONERS = ("ilu0", "jacobi", "mg")
+CYCLES = ("V", "W")
 ORDERINGS = ("auto", "natural")
 _FILL_SAMPLES = 40000  # rows sampled by the reflection estimate
 _FM = {"contract"}  # fastmath: allow fused multiply-add only (no reassociation)
@@ -99,9 +139,11 @@ class LinearSolverSettings:
     Parameters
     ----------
     method : {"bicgstab", "direct"}
-    preconditioner : {"ilu0", "jacobi"}
+    preconditioner : {"ilu0", "jacobi", "mg"}
         Used by ``"bicgstab"``. ILU(0) of a (2n+1)-point stencil changes only the pivots,
-        so its set-up is one cheap sweep.
+        so its set-up is one cheap sweep. ``"mg"``: one aggregation-multigrid cycle with
+        ILU(0) smoothing (module docstring); its set-up is O(N) and is rebuilt per system
+        (policy), as cheaply as the ILU(0) itself, so nothing is reused across policies.
     rtol : float
         Relative residual ``||b - M V|| / ||b||`` to reach (default 1e-8).
     maxiter : int
@@ -118,6 +160,14 @@ class LinearSolverSettings:
         would stop good solves. A spike of ``1e10`` leaves at most about 6 correct digits
         (the attainable accuracy is about ``eps * max_k ||r_k||``), so nothing is lost by
         stopping there.
+    mg_cycle : {"V", "W"}
+        Multigrid cycle of ``"mg"`` (default ``"V"``; ``"W"`` visits each coarse level
+        twice: fewer iterations under refinement, more work per cycle).
+    mg_presmooth, mg_postsmooth : int
+        ILU(0) smoothing steps before and after the coarse correction (default 1 and 1;
+        at least one in all).
+    mg_coarsest : int
+        A level with at most this many nodes is solved directly (default 2000).
     """
 
     method: str = "bicgstab"
@@ -126,6 +176,10 @@ class LinearSolverSettings:
     maxiter: int = 2000
     ordering: str = "auto"
     divtol: float = 1e10
+    mg_cycle: str = "V"
+    mg_presmooth: int = 1
+    mg_postsmooth: int = 1
+    mg_coarsest: int = 2000
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -144,6 +198,17 @@ class LinearSolverSettings:
             raise ValueError(f"`maxiter` must be at least 1, got {self.maxiter}")
         if not self.divtol > 1:
             raise ValueError(f"`divtol` must be above 1, got {self.divtol}")
+        if self.mg_cycle not in CYCLES:
+            raise ValueError(f"`mg_cycle` must be one of {CYCLES}, got {self.mg_cycle!r}")
+        for name in ("mg_presmooth", "mg_postsmooth", "mg_coarsest"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                raise TypeError(f"`{name}` must be an int, got {v!r}")
+            if v < (1 if name == "mg_coarsest" else 0):
+                raise ValueError(f"`{name}` must be at least "
+                                 f"{1 if name == 'mg_coarsest' else 0}, got {v}")
+        if self.mg_presmooth + self.mg_postsmooth < 1:
+            raise ValueError("`mg_presmooth + mg_postsmooth` must be at least 1")
 
 
 @dataclass
@@ -153,7 +218,7 @@ class LinearSolveInfo:
     Attributes
     ----------
     method : str
-        ``"direct"``, ``"bicgstab+ilu0"``, ``"bicgstab+jacobi"``, or
+        ``"direct"``, ``"bicgstab+ilu0"``, ``"bicgstab+jacobi"``, ``"bicgstab+mg"``, or
         ``"bicgstab+jacobi (ilu0 breakdown)"`` when ILU(0) had a non-positive pivot and the
         solve fell back to Jacobi.
     iterations : int
@@ -238,13 +303,14 @@ def _ilu0_tables(S, perm, cols, offs, nd):  # type: ignore[no-untyped-def]
     diagonal, so L and U keep A's off-diagonals and only the pivots ``D~`` change:
     ``D~_i = a_ii - sum_{lower k} a_ik a_ki / D~_k``. Returns ``Lh = D~^{-1} L`` and
     ``Uh = D~^{-1} U`` as ``(N, n)`` tables (column ``a`` pairs with stride ``s_a``,
-    ``s_0 > ... > s_{n-1}``), ``c = diag(A) / D~ - 2`` and ``1 / D~``.
+    ``s_0 > ... > s_{n-1}``), ``c = diag(A) / D~ - 2`` and ``1 / D~`` (the pivots
+    themselves are not kept: ``D~ = 1 / dinv`` where needed). Returns
+    ``(dinv, c, Lh, Uh)``.
 
     Row ``i`` of the reordered system is row ``perm[i]`` of ``S`` with its slots
     permuted by ``cols`` (an axis reflection; see :func:`_reflection_maps`).
     """
     N, K = S.shape
-    D = np.empty(N)
     dinv = np.empty(N)
     c = np.empty(N)
     Lh = np.empty((N, nd))
@@ -261,14 +327,13 @@ def _ilu0_tables(S, perm, cols, offs, nd):  # type: ignore[no-untyped-def]
                 acc += lower * Uh[k, a]  # a_ik a_ki / D~_k: row k is already scaled
         diag = S[pi, nd]
         d = diag - acc
-        D[i] = d
         di = 1.0 / d
         dinv[i] = di
         c[i] = diag * di - 2.0
         for a in range(nd):
             Lh[i, a] *= di
             Uh[i, a] *= di
-    return D, dinv, c, Lh, Uh
+    return dinv, c, Lh, Uh
 
 
 @numba.njit(cache=True, fastmath=_FM)
@@ -438,7 +503,7 @@ def _seam_add(rows, cols, vals, x, out, sign):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, fastmath=_FM)
-def _true_norm2(Lh, st, D, r):  # type: ignore[no-untyped-def]
+def _true_norm2(Lh, st, dinv, r):  # type: ignore[no-untyped-def]
     """``||D~ (I + Lh) r||^2``: the true residual of the split system's residual ``r``."""
     N, nd = Lh.shape
     acc = 0.0
@@ -448,7 +513,7 @@ def _true_norm2(Lh, st, D, r):  # type: ignore[no-untyped-def]
             j = i - st[a]
             if j >= 0:
                 s += Lh[i, a] * r[j]
-        s *= D[i]
+        s /= dinv[i]
         acc += s * s
     return acc
 
@@ -609,7 +674,6 @@ class _ILU0:
 
     flips: tuple[bool, ...]
     strides: NDArray[np.int64]
-    D: Array
     dinv: Array
     c: Array
     Lh: Array
@@ -621,7 +685,7 @@ class _ILU0:
     @property
     def broke_down(self) -> bool:
         """A non-positive or non-finite pivot: not the ILU(0) of an M-matrix."""
-        return not (bool(np.all(self.D > 0)) and bool(np.all(np.isfinite(self.dinv))))
+        return not (bool(np.all(self.dinv > 0)) and bool(np.all(np.isfinite(self.dinv))))
 
 
 class StencilSystem:
@@ -702,7 +766,8 @@ class StencilSystem:
         self.seam_cols = np.ascontiguousarray(cols, dtype=np.int64)
         self.seam_vals = np.ascontiguousarray(vals, dtype=float)
         self._ilu: dict[str, _ILU0] = {}
-        self.diagonal = np.ascontiguousarray(self.S[:, self.nd])
+        self._mg: dict[tuple[str, str, int, int, int], _Multigrid] = {}
+        self._diagonal: Array | None = None
 
     @classmethod
     def _from_parts(
@@ -742,9 +807,30 @@ class StencilSystem:
         return self.S.shape[0]
 
     @property
+    def diagonal(self) -> Array:
+        """``(N,)`` the diagonal (a contiguous copy, made on first use: Jacobi only)."""
+        if self._diagonal is None:
+            self._diagonal = np.ascontiguousarray(self.S[:, self.nd])
+        return self._diagonal
+
+    @property
     def has_seam(self) -> bool:
         """Whether there are seam couplings (some axis is periodic)."""
         return self.seam_rows.size > 0
+
+    def nbytes(self) -> dict[str, int]:
+        """Bytes held per table: the stencil, its diagonal, the seam list and every
+        preconditioner built so far (ILU(0) factors, multigrid hierarchies)."""
+        out = {"S": self.S.nbytes,
+               "diagonal": 0 if self._diagonal is None else self._diagonal.nbytes,
+               "seam": sum(a.nbytes for a in (self.seam_rows, self.seam_slots,
+                                              self.seam_cols, self.seam_vals))}
+        for key, ilu in self._ilu.items():
+            for name in ("dinv", "c", "Lh", "Uh", "seam_rows", "seam_cols", "seam_vals"):
+                out[f"ilu0[{key}].{name}"] = getattr(ilu, name).nbytes
+        for mg in self._mg.values():
+            out["multigrid"] = mg.nbytes
+        return out
 
     def table(self) -> Array:
         """The full slot table ``(N, 2n+1)``, seam coefficients in their slots (a copy)."""
@@ -796,6 +882,18 @@ class StencilSystem:
                                          slots[order], cols[order], self.seam_vals[order])
 
     # ---------------------------------------------------------------- preconditioners
+    def multigrid(self, settings: LinearSolverSettings) -> _Multigrid:
+        """The multigrid hierarchy for ``settings`` (built once per system and settings)."""
+        key = (settings.ordering, settings.mg_cycle, settings.mg_presmooth,
+               settings.mg_postsmooth, settings.mg_coarsest)
+        mg = self._mg.get(key)
+        if mg is None:
+            mg = _Multigrid(self, ordering=settings.ordering, cycle=settings.mg_cycle,
+                            pre=settings.mg_presmooth, post=settings.mg_postsmooth,
+                            coarsest=settings.mg_coarsest)
+            self._mg = {key: mg}
+        return mg
+
     def setup(self, preconditioner: str, ordering: str = "auto") -> None:
         """Build (once) the preconditioner; ``ordering`` as in :class:`LinearSolverSettings`.
 
@@ -807,7 +905,7 @@ class StencilSystem:
             )
         if ordering not in ORDERINGS:
             raise ValueError(f"`ordering` must be one of {ORDERINGS}, got {ordering!r}")
-        if preconditioner != "ilu0" or ordering in self._ilu:
+        if preconditioner not in ("ilu0", "mg") or ordering in self._ilu:
             return
         n = self.nd
         if ordering == "auto":
@@ -815,7 +913,7 @@ class StencilSystem:
         else:
             flips = (False,) * n
         perm, cols = _reflection_maps(self.shape, flips)
-        D, dinv, c, Lh, Uh = _ilu0_tables(self.S, perm, cols, self.offsets, n)
+        dinv, c, Lh, Uh = _ilu0_tables(self.S, perm, cols, self.offsets, n)
         strides = np.ascontiguousarray(self.offsets[n + 1 :][::-1])  # s_0 > ... > s_{n-1}
         # the seam part in the reflected order (perm is an involution: old -> new too),
         # scaled by the pivots: D~^{-1} W
@@ -824,7 +922,7 @@ class StencilSystem:
         order = np.lexsort((wc, wr))
         wr, wc = np.ascontiguousarray(wr[order]), np.ascontiguousarray(wc[order])
         wv = np.ascontiguousarray(self.seam_vals[order] * dinv[wr])
-        self._ilu[ordering] = _ILU0(flips, strides, D, dinv, c, Lh, Uh, wr, wc, wv)
+        self._ilu[ordering] = _ILU0(flips, strides, dinv, c, Lh, Uh, wr, wc, wv)
 
 
 def _stencil_to_csr(
@@ -845,6 +943,309 @@ def _stencil_to_csr(
     M = sp.csr_matrix((v, (r, c)), shape=(N, N))
     M.sort_indices()
     return M
+
+
+# ------------------------------------------------------------------- multigrid
+@numba.njit(cache=True)
+def _galerkin(S, shape, fac, wr, wc, ws, wv, cshape, Sc):  # type: ignore[no-untyped-def]
+    """``Sc = P^T A P`` for the piecewise-constant prolongation of 2-node (or 1-node)
+    aggregates per axis (``fac[k]`` 2 or 1), written as a coarse slot table.
+
+    A fine coupling along axis k either stays inside its aggregate (it goes to the coarse
+    diagonal) or joins neighbouring aggregates along axis k (it goes to the same slot of
+    the coarse table), so the coarse matrix is again a (2n+1)-point stencil; seam
+    couplings ``(wr, wc, ws, wv)`` go to the coarse seam slot of the same axis.
+    ``Sc`` must be zero on entry; its seam slots receive the seam coefficients.
+    """
+    N, K = S.shape
+    n = (K - 1) // 2
+    cstr = np.ones(n, dtype=np.int64)
+    fstr = np.ones(n, dtype=np.int64)
+    for k in range(n - 2, -1, -1):
+        cstr[k] = cstr[k + 1] * cshape[k + 1]
+        fstr[k] = fstr[k + 1] * shape[k + 1]
+    idx = np.zeros(n, dtype=np.int64)
+    for i in range(N):
+        J = 0
+        for k in range(n):
+            J += (idx[k] // fac[k]) * cstr[k]
+        Sc[J, n] += S[i, n]
+        for a in range(K):
+            if a == n:
+                continue
+            v = S[i, a]
+            if v == 0.0:
+                continue
+            if a < n:
+                k = a
+                nb = idx[k] - 1
+            else:
+                k = K - 1 - a
+                nb = idx[k] + 1
+            if nb // fac[k] == idx[k] // fac[k]:
+                Sc[J, n] += v
+            else:
+                Sc[J, a] += v
+        k = n - 1
+        while k >= 0:
+            idx[k] += 1
+            if idx[k] < shape[k]:
+                break
+            idx[k] = 0
+            k -= 1
+    for e in range(wr.shape[0]):
+        r = wr[e]
+        c = wc[e]
+        J = 0
+        Jc = 0
+        for k in range(n):
+            ik = (r // fstr[k]) % shape[k]
+            jk = (c // fstr[k]) % shape[k]
+            J += (ik // fac[k]) * cstr[k]
+            Jc += (jk // fac[k]) * cstr[k]
+        if J == Jc:
+            Sc[J, n] += wv[e]
+        else:
+            Sc[J, ws[e]] += wv[e]
+    return Sc
+
+
+@numba.njit(cache=True)
+def _line_parent(line, shape, fac, cstr):  # type: ignore[no-untyped-def]
+    """Flat coarse index of the aggregate holding node 0 of grid line ``line`` (the lines
+    run along the last axis, numbered in C order)."""
+    n = shape.shape[0]
+    J = 0
+    rem = line
+    for k in range(n - 2, -1, -1):
+        ik = rem % shape[k]
+        rem //= shape[k]
+        J += (ik // fac[k]) * cstr[k]
+    return J
+
+
+@numba.njit(cache=True)
+def _coarse_strides(cshape):  # type: ignore[no-untyped-def]
+    n = cshape.shape[0]
+    cstr = np.ones(n, dtype=np.int64)
+    for k in range(n - 2, -1, -1):
+        cstr[k] = cstr[k + 1] * cshape[k + 1]
+    return cstr
+
+
+@numba.njit(cache=True)
+def _restrict(r, shape, fac, cshape, rc):  # type: ignore[no-untyped-def]
+    """``rc = P^T r``: sum over each aggregate."""
+    cstr = _coarse_strides(cshape)
+    n = shape.shape[0]
+    m = shape[n - 1]
+    sh = 1 if fac[n - 1] == 2 else 0
+    rc[:] = 0.0
+    for line in range(r.shape[0] // m):
+        J0 = _line_parent(line, shape, fac, cstr)
+        base = line * m
+        for q in range(m):
+            rc[J0 + (q >> sh)] += r[base + q]
+    return rc
+
+
+@numba.njit(cache=True)
+def _residual_restrict(S, offs, x, b, shape, fac, cshape, rc):  # type: ignore[no-untyped-def]
+    """``rc = P^T (b - S x)`` in one pass (the in-range part; seams added by the caller)."""
+    N, K = S.shape
+    cstr = _coarse_strides(cshape)
+    n = shape.shape[0]
+    m = shape[n - 1]
+    sh = 1 if fac[n - 1] == 2 else 0
+    rc[:] = 0.0
+    for line in range(N // m):
+        J0 = _line_parent(line, shape, fac, cstr)
+        base = line * m
+        for q in range(m):
+            i = base + q
+            s = b[i]
+            for a in range(K):
+                j = i + offs[a]
+                if 0 <= j < N:
+                    s -= S[i, a] * x[j]
+            rc[J0 + (q >> sh)] += s
+    return rc
+
+
+@numba.njit(cache=True)
+def _seam_restrict(rows, cols, vals, x, shape, fac, cshape, rc):  # type: ignore[no-untyped-def]
+    """``rc -= P^T (W x)`` for the seam couplings ``W``."""
+    n = shape.shape[0]
+    cstr = _coarse_strides(cshape)
+    fstr = _coarse_strides(shape)
+    for e in range(rows.shape[0]):
+        r = rows[e]
+        J = 0
+        for k in range(n):
+            J += (((r // fstr[k]) % shape[k]) // fac[k]) * cstr[k]
+        rc[J] -= vals[e] * x[cols[e]]
+    return rc
+
+
+@numba.njit(cache=True)
+def _prolong_add(ec, shape, fac, cshape, x):  # type: ignore[no-untyped-def]
+    """``x += P ec``: each node takes its aggregate's value."""
+    cstr = _coarse_strides(cshape)
+    n = shape.shape[0]
+    m = shape[n - 1]
+    sh = 1 if fac[n - 1] == 2 else 0
+    for line in range(x.shape[0] // m):
+        J0 = _line_parent(line, shape, fac, cstr)
+        base = line * m
+        for q in range(m):
+            x[base + q] += ec[J0 + (q >> sh)]
+    return x
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _ilu_solve(Lh, Uh, st, dinv, r, out):  # type: ignore[no-untyped-def]
+    """``out = (I + Uh)^{-1} (I + Lh)^{-1} D~^{-1} r``: one ILU(0) solve (in place allowed)."""
+    N, nd = Lh.shape
+    last = nd - 1
+    prev = 0.0
+    for i in range(N):
+        s = r[i] * dinv[i]
+        for a in range(last):
+            j = i - st[a]
+            if j >= 0:
+                s -= Lh[i, a] * out[j]
+        prev = s - Lh[i, last] * prev
+        out[i] = prev
+    prev = 0.0
+    for i in range(N - 1, -1, -1):
+        s = out[i]
+        for a in range(last):
+            j = i + st[a]
+            if j < N:
+                s -= Uh[i, a] * out[j]
+        prev = s - Uh[i, last] * prev
+        out[i] = prev
+    return out
+
+
+def _coarsening(shape: tuple[int, ...], periodic: tuple[bool, ...],
+                min_nodes: int) -> tuple[int, ...]:
+    """Per axis 2 (pair the nodes) or 1 (keep): an axis is coarsened while it has at least
+    ``2 * min_nodes`` nodes (semicoarsening of the short axes)."""
+    return tuple(2 if nk >= 2 * min_nodes else 1 for nk in shape)
+
+
+class _Multigrid:
+    """Aggregation (geometric) multigrid of a stencil system, used as a preconditioner.
+
+    Level ``l + 1`` is the grid of 2-node aggregates of level ``l`` along every axis with
+    at least ``2 * min_nodes`` nodes; its matrix is the Galerkin product ``P^T A P`` with
+    the piecewise-constant prolongation ``P``, which for the upwind operator is the upwind
+    operator of the coarse grid with the face-averaged drift (a nonsingular M-matrix
+    again: off-diagonals ``<= 0``, row sums ``2^d kappa``). Each level is smoothed by its
+    own ILU(0) (in the reflection its fill estimate chooses); the coarsest is solved by
+    SuperLU. One :meth:`apply` is one V-cycle (W with ``cycle="W"``) from a zero guess, a
+    fixed linear operator, so BiCGSTAB can be preconditioned by it.
+    """
+
+    def __init__(self, system: StencilSystem, *, ordering: str, cycle: str, pre: int,
+                 post: int, coarsest: int, min_nodes: int = 3) -> None:
+        self.cycle = cycle
+        self.pre = pre
+        self.post = post
+        self.levels: list[StencilSystem] = [system]
+        self.facs: list[NDArray[np.int64]] = []
+        self.ilus: list[_ILU0] = []
+        sysl = system
+        while sysl.size > coarsest:
+            fac = _coarsening(sysl.shape, sysl.periodic, min_nodes)
+            if all(f == 1 for f in fac):
+                break
+            cshape = tuple(-(-nk // f) for nk, f in zip(sysl.shape, fac, strict=True))
+            K = 2 * sysl.nd + 1
+            Sc = np.zeros((int(np.prod(cshape)), K))
+            _galerkin(sysl.S, np.asarray(sysl.shape, dtype=np.int64),
+                      np.asarray(fac, dtype=np.int64), sysl.seam_rows, sysl.seam_cols,
+                      sysl.seam_slots, sysl.seam_vals, np.asarray(cshape, dtype=np.int64), Sc)
+            rows, slots, cols = seam_index(cshape, sysl.periodic)
+            if rows.size:
+                vals = Sc[rows, slots]
+                Sc[rows, slots] = 0.0
+            else:
+                vals = np.zeros(0)
+            self.facs.append(np.asarray(fac, dtype=np.int64))
+            sysl = StencilSystem._from_parts(Sc, cshape, sysl.periodic, rows, slots, cols, vals)
+            self.levels.append(sysl)
+        for lev in self.levels[:-1]:
+            lev.setup("ilu0", ordering)
+            self.ilus.append(lev._ilu[ordering])
+        self.lu = spla.splu(self.levels[-1].to_csr().tocsc())
+        self._work = [(np.empty(lev.size), np.empty(lev.size)) for lev in self.levels]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the hierarchy beyond the fine system's own table."""
+        tot = 0
+        for lev in self.levels[1:]:
+            tot += lev.S.nbytes
+        for ilu in self.ilus[1:]:
+            tot += sum(a.nbytes for a in (ilu.dinv, ilu.c, ilu.Lh, ilu.Uh))
+        for a, b in self._work:
+            tot += a.nbytes + b.nbytes
+        return tot
+
+    def _smooth(self, lv: int, b: Array, x: Array, sweeps: int, zero: bool) -> None:
+        """``sweeps`` ILU(0) steps ``x += M^{-1} (b - A x)`` (``x = M^{-1} b`` first when
+        ``zero``: the guess is 0)."""
+        lev, ilu = self.levels[lv], self.ilus[lv]
+        r, z = self._work[lv]
+        for s in range(sweeps):
+            if zero and s == 0:
+                r[:] = b
+            else:
+                _residual(lev.S, lev.offsets, x, b, r)
+                if lev.has_seam:
+                    _seam_add(lev.seam_rows, lev.seam_cols, lev.seam_vals, x, r, -1.0)
+            rp = _reflect_vector(r, lev.shape, ilu.flips)
+            _ilu_solve(ilu.Lh, ilu.Uh, ilu.strides, ilu.dinv, rp, z)
+            zz = _reflect_vector(z, lev.shape, ilu.flips)
+            if zero and s == 0:
+                x[:] = zz
+            else:
+                x += zz
+
+    def _solve(self, lv: int, b: Array) -> Array:
+        if lv == len(self.levels) - 1:
+            return np.asarray(self.lu.solve(b))
+        lev = self.levels[lv]
+        x = np.zeros_like(b)
+        zero = True
+        if self.pre:
+            self._smooth(lv, b, x, self.pre, True)
+            zero = False
+        nxt = self.levels[lv + 1]
+        shp = np.asarray(lev.shape, dtype=np.int64)
+        cshp = np.asarray(nxt.shape, dtype=np.int64)
+        fac = self.facs[lv]
+        for _ in range(2 if self.cycle == "W" and lv + 2 < len(self.levels) else 1):
+            rc = np.empty(nxt.size)
+            if zero:
+                _restrict(b, shp, fac, cshp, rc)
+            else:
+                _residual_restrict(lev.S, lev.offsets, x, b, shp, fac, cshp, rc)
+                if lev.has_seam:
+                    _seam_restrict(lev.seam_rows, lev.seam_cols, lev.seam_vals, x, shp, fac,
+                                   cshp, rc)
+            ec = self._solve(lv + 1, rc)
+            _prolong_add(ec, shp, fac, cshp, x)
+            zero = False
+        if self.post:
+            self._smooth(lv, b, x, self.post, False)
+        return x
+
+    def apply(self, b: Array, out: Array) -> Array:
+        out[:] = self._solve(0, b)
+        return out
 
 
 # ---------------------------------------------------------------------- the solvers
@@ -942,7 +1343,7 @@ def solve_linear(
         ilu = system._ilu[st.ordering]
         if ilu.broke_down:  # not an M-matrix: ILU(0) broke down
             ilu, method = None, "bicgstab+jacobi (ilu0 breakdown)"
-    if ilu is None:
+    if ilu is None and pre != "mg":
         d = system.diagonal
         if not np.all(d != 0.0):
             raise ValueError("`system` has a zero diagonal entry: Jacobi cannot scale it")
@@ -952,7 +1353,11 @@ def solve_linear(
         if res0 <= tol:  # already converged: keep the warm start exactly
             t2 = time.perf_counter()
             return x0.copy(), info(method, 0, res0, t1 - t0, t2 - t1, [res0])
-    if ilu is not None:
+    if pre == "mg":
+        mg = system.multigrid(st)
+        t1 = time.perf_counter()
+        x, its, hist = _solve_right(system, mg.apply, b, x0, tol, st.maxiter, st.divtol, method)
+    elif ilu is not None:
         x, its, hist = _solve_eisenstat(system, ilu, b, x0, tol, st.maxiter, st.divtol, method)
     else:
         x, its, hist = _solve_jacobi(system, b, x0, tol, st.maxiter, st.divtol, method)
@@ -961,6 +1366,56 @@ def solve_linear(
     if not np.isfinite(res):
         raise LinearSolverError(method, its, res, "non-finite solution")
     return x, info(method, its, res, t1 - t0, t2 - t1, hist)
+
+
+def _solve_right(
+    system: StencilSystem,
+    precond: Callable[[Array, Array], Array],
+    b: Array,
+    x0: Array | None,
+    rtol: float,
+    maxiter: int,
+    divtol: float,
+    name: str,
+) -> tuple[Array, int, list[float]]:
+    """BiCGSTAB on the right-preconditioned ``A M^{-1} y = r0``, ``x = x0 + M^{-1} y``.
+
+    Its residual is the true one in exact arithmetic; the true residual is checked at the
+    end and the iteration resumed from the new ``x`` until it is reached or ``maxiter``
+    is spent. A warm start solves for the correction, so ``M^{-1}`` is never inverted.
+    """
+    bnorm = float(np.sqrt(_dot(b, b)))
+    if bnorm == 0.0:
+        return np.zeros_like(b), 0, [0.0]
+    z = np.empty_like(b)
+    seam = system.has_seam
+    wr, wc, wv = system.seam_rows, system.seam_cols, system.seam_vals
+
+    def op(v: Array, out: Array) -> Array:
+        precond(v, z)
+        _matvec(system.S, system.offsets, z, out)
+        if seam:
+            _seam_add(wr, wc, wv, z, out, 1.0)
+        return out
+
+    x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=float)
+    r = b.copy() if x0 is None else system.residual(x, b)
+    its_total = 0
+    hist: list[float] = []
+    for _ in range(8):
+        rn = float(np.sqrt(_dot(r, r)))
+        if rn <= rtol * bnorm or its_total >= maxiter:
+            break
+        y, its, h = _bicgstab(op, r, None, rtol * bnorm / rn, maxiter - its_total,
+                              divtol=divtol, name=name, its_before=its_total)
+        its_total += its
+        hist.extend(hh * rn / bnorm for hh in h)
+        x += precond(y, z)
+        r = system.residual(x, b)
+        true = float(np.sqrt(_dot(r, r))) / bnorm
+        if not np.isfinite(true):
+            raise LinearSolverError(name, its_total, true, "non-finite true residual")
+    return x, its_total, hist
 
 
 def _solve_jacobi(
@@ -1053,10 +1508,10 @@ def _solve_eisenstat(
     y = None
     if x0 is not None:
         y = _unit_upper_times(Uh, strides, _reflect_vector(x0, shape, flips), np.empty_like(b))
-    D = ilu.D
+    dinv = ilu.dinv
 
     def true_norm(r: Array) -> float:
-        return float(np.sqrt(_true_norm2(Lh, strides, D, r))) / bnorm
+        return float(np.sqrt(_true_norm2(Lh, strides, dinv, r))) / bnorm
 
     target = rtol
     its_total = 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
@@ -105,29 +106,43 @@ class UpwindStencil:
         (across the seam on a periodic axis, to the wrapped node); 0 for an absent
         neighbour; diagonal: minus the sum of the off-diagonals, so rows sum to zero.
         """
-        g = self.grid
-        n = g.ndim
-        f = np.asarray(drift, dtype=float).reshape(n, -1)
-        vals = np.zeros((g.size, 2 * n + 1))
-        for k in range(n):
-            vals[:, 2 * n - k] = np.maximum(f[k], 0.0) / g.spacing[k]
-            vals[:, k] = np.maximum(-f[k], 0.0) / g.spacing[k]
-        if not all(g.periodic):
-            vals *= self.valid
-        vals[:, n] = -vals.sum(axis=1)
+        vals = self.system_values(drift, 0.0)
+        np.negative(vals, out=vals)
         return vals
 
-    def system_values(self, drift: Array, kappa: float) -> Array:
+    def system_values(self, drift: Array, kappa: float, out: Array | None = None) -> Array:
         """Slot table ``(size, 2n+1)`` of ``kappa I - A_u``: the one builder of that matrix.
 
         :func:`system_matrix` (CSR) and
         :meth:`densafe.hjb.linsolve.StencilSystem.from_drift` (stencil form) both start
-        from it.
+        from it. One compiled pass from the drift to the table: no temporaries of the
+        table's size (the table itself is the only ``(size, 2n+1)`` array; with ``out``
+        given, not even that is allocated).
+
+        Parameters
+        ----------
+        drift : ndarray, shape ``(n, *grid.shape)``
+        kappa : float
+            ``0`` gives ``-A_u``.
+        out : ndarray, shape ``(size, 2n+1)``, float64, C-contiguous, optional
+            Written in place and returned.
         """
-        vals = self.slot_values(drift)
-        np.negative(vals, out=vals)
-        vals[:, self.grid.ndim] += kappa
-        return vals
+        g = self.grid
+        n = g.ndim
+        f = np.ascontiguousarray(drift, dtype=np.float64).reshape(n, -1)
+        if f.shape[1] != g.size:
+            raise ValueError(f"`drift` must have shape {(n,) + g.shape}, got {np.shape(drift)}")
+        if out is None:
+            out = np.empty((g.size, 2 * n + 1))
+        elif (out.shape != (g.size, 2 * n + 1) or out.dtype != np.float64
+              or not out.flags.c_contiguous):
+            raise ValueError(f"`out` must be a C-contiguous float64 array of shape "
+                             f"{(g.size, 2 * n + 1)}")
+        inv_dx = 1.0 / np.asarray(g.spacing, dtype=np.float64)
+        shape = np.asarray(g.shape, dtype=np.int64)
+        per = np.asarray(g.periodic, dtype=np.bool_)
+        _system_table(f, inv_dx, shape, per, float(kappa), out)
+        return out
 
     def matrix(self, slot_values: Array) -> sp.csr_matrix:
         """CSR matrix from a ``(size, 2n+1)`` slot table (explicit zeros kept: fixed pattern).
@@ -138,6 +153,45 @@ class UpwindStencil:
         data = slot_values[self.valid] if gather is None else slot_values.ravel()[gather]
         N = self.grid.size
         return sp.csr_matrix((data, cols, indptr), shape=(N, N))
+
+
+@numba.njit(cache=True)
+def _system_table(f, inv_dx, shape, periodic, kappa, out):  # type: ignore[no-untyped-def]
+    """Fill the slot table of ``kappa I - A_u`` node by node (see ``system_values``).
+
+    The diagonal is ``kappa`` plus the sum of the generator's off-diagonals, added in
+    slot order (backward slots, then forward slots from the last axis to the first).
+    """
+    n, N = f.shape
+    K = 2 * n + 1
+    idx = np.zeros(n, dtype=np.int64)
+    for i in range(N):
+        for k in range(n):
+            fk = f[k, i]
+            fw = fk * inv_dx[k] if fk > 0.0 else 0.0
+            bw = -fk * inv_dx[k] if fk < 0.0 else 0.0
+            if not periodic[k]:
+                if idx[k] == 0:
+                    bw = 0.0
+                if idx[k] == shape[k] - 1:
+                    fw = 0.0
+            out[i, k] = bw
+            out[i, K - 1 - k] = fw
+        s = 0.0
+        for a in range(K):
+            if a != n:
+                s += out[i, a]
+                out[i, a] = -out[i, a]
+        out[i, n] = s + kappa
+        # advance the multi-index (C order: the last axis fastest)
+        k = n - 1
+        while k >= 0:
+            idx[k] += 1
+            if idx[k] < shape[k]:
+                break
+            idx[k] = 0
+            k -= 1
+    return out
 
 
 def seam_index(
