@@ -146,7 +146,8 @@ class Grid:
         """``x - y`` (state-first), taken the short way round on periodic axes."""
         d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
         if not self.any_periodic:
-            return d
+            result: NDArray[np.float64] = d
+            return result
         d = np.array(d, copy=True)
         for k in range(self.ndim):
             if self.periodic[k]:

@@ -60,7 +60,9 @@ class ControlAffine:
     def __call__(self, x: Array, u: Array) -> Array:
         g = np.asarray(self.input_matrix(x), dtype=float)
         u = np.asarray(u, dtype=float)
-        return np.asarray(self.drift(x), dtype=float) + np.einsum("ij...,j...->i...", g, u)
+        result: Array = np.asarray(self.drift(x), dtype=float) + np.einsum(
+            "ij...,j...->i...", g, u)
+        return result
 
     @classmethod
     def linear(cls, A: ArrayLike, B: ArrayLike) -> ControlAffine:
@@ -75,7 +77,8 @@ class ControlAffine:
             raise ValueError(f"`B` must have {A_.shape[0]} rows, got shape {B_.shape}")
 
         def drift(x: Array) -> Array:
-            return np.einsum("ij,j...->i...", A_, x)
+            result: Array = np.einsum("ij,j...->i...", A_, x)
+            return result
 
         def input_matrix(x: Array) -> Array:
             return np.broadcast_to(
@@ -131,7 +134,8 @@ class QuadraticCost:
     def __call__(self, x: Array, u: Array) -> Array:
         d = np.asarray(u, dtype=float) - self.ref(x)
         quad = np.einsum("i...,ij,j...->...", d, self.R, d)
-        return self.state_part(x) + quad
+        result: Array = self.state_part(x) + quad
+        return result
 
     @classmethod
     def lqr(cls, Q: ArrayLike, R: ArrayLike) -> QuadraticCost:
@@ -139,7 +143,8 @@ class QuadraticCost:
         Q_ = np.atleast_2d(np.asarray(Q, dtype=float))
 
         def state_cost(x: Array) -> Array:
-            return np.einsum("i...,ij,j...->...", x, Q_, x)
+            result: Array = np.einsum("i...,ij,j...->...", x, Q_, x)
+            return result
 
         return cls(R=np.atleast_2d(np.asarray(R, dtype=float)), state_cost=state_cost)
 

@@ -735,7 +735,9 @@ def _ascent(st: SynthesisSettings, state: dict[str, Any], viol: Array,
     if peak <= 0.0:
         return sigma
     step = state["beta"] * state["scale"] / peak
-    return np.maximum(0.0, sigma + step * viol)  # viol and sigma vanish off X_d
+    # viol and sigma vanish off X_d
+    result: Array = np.maximum(0.0, sigma + step * viol)
+    return result
 
 
 def _checks(st: SynthesisSettings, fraction: float, excess: float, n_bad: int | None,

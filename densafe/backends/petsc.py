@@ -1265,7 +1265,8 @@ def _ascent(lay: GridLayout, st: Any, state: dict[str, Any], viol: Array,
     """Step 5 of :func:`densafe.synthesize` (its ``_ascent``) with the peak a global max."""
     sigma: Array = state["sigma"]
     if st.step == "fixed":
-        return np.maximum(0.0, sigma + st.alpha * viol)
+        result: Array = np.maximum(0.0, sigma + st.alpha * viol)
+        return result
     prev = state["prev_fraction"]
     if prev is not None and fraction > 0.5 * prev:
         state["beta"] *= 2.0
@@ -1274,4 +1275,5 @@ def _ascent(lay: GridLayout, st: Any, state: dict[str, Any], viol: Array,
     if peak <= 0.0:
         return sigma
     step = state["beta"] * state["scale"] / peak
-    return np.maximum(0.0, sigma + step * viol)
+    stepped: Array = np.maximum(0.0, sigma + step * viol)
+    return stepped

@@ -68,7 +68,9 @@ _INVPHI = (math.sqrt(5.0) - 1.0) / 2.0  # golden-section ratio, 0.618...
 
 def upwind_hamiltonian(cost: Array | float, drift: Array, Dp: Array, Dm: Array) -> Array:
     """``C + sum_k max(f_k,0) D_k^+ V + min(f_k,0) D_k^- V``; drift, Dp, Dm ``(n, *b)``."""
-    return cost + np.sum(np.maximum(drift, 0.0) * Dp + np.minimum(drift, 0.0) * Dm, axis=0)
+    result: Array = cost + np.sum(
+        np.maximum(drift, 0.0) * Dp + np.minimum(drift, 0.0) * Dm, axis=0)
+    return result
 
 
 # ------------------------------------------------------------ the affine-quadratic form
@@ -201,7 +203,8 @@ def improve_model(
         _pieces_kernel(model.a, np.ascontiguousarray(model.G[:, 0]), model.g[0],
                        np.ascontiguousarray(model.R[0, 0]), dp, dm, float(wlo[0]),
                        float(whi[0]), out)
-        return (out + model.origin[0]).reshape((1,) + shape)
+        result: Array = (out + model.origin[0]).reshape((1,) + shape)
+        return result
 
     def H(w: Array) -> Array:
         return model.hamiltonian(w, dp, dm)
@@ -893,8 +896,9 @@ def _node_diffs(V, i, idx, shape, strides, periodic, dx, dp, dm):  # type: ignor
 
 
 @numba.njit(cache=True)
-def _exact1_kernel(V, shape, strides, periodic, dx, a, da, b, db, g, dg, R, dR, lo, hi,
-                   origin, out):  # type: ignore[no-untyped-def]
+def _exact1_kernel(  # type: ignore[no-untyped-def]
+    V, shape, strides, periodic, dx, a, da, b, db, g, dg, R, dR, lo, hi, origin, out
+):
     """Scalar input: the exact minimizer of the upwind Hamiltonian at every node, from V.
 
     ``a, b`` compact ``(n, *)``, ``g, R`` compact ``(1, *)`` with their carry tables
@@ -948,8 +952,10 @@ def _h_model(w, ao, Go, go, Ro, m, dp, dm):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _exactm_kernel(V, shape, strides, periodic, dx, a, da, G, dG, g, dg, R, dR, Ri, dRi,
-                   wlo, whi, origin, current, use_current, out):  # type: ignore[no-untyped-def]
+def _exactm_kernel(  # type: ignore[no-untyped-def]
+    V, shape, strides, periodic, dx, a, da, G, dG, g, dg, R, dR, Ri, dRi, wlo, whi, origin,
+    current, use_current, out
+):
     """Several inputs: the best of the clipped stationary points of the ``2^n`` sign
     patterns, the box corners and (``use_current``) the present policy, on the true ``H``
     (first on ties), at every node, from V. ``current, out`` are ``(m, N)``."""
@@ -1110,6 +1116,8 @@ def hamiltonian_from_value(
     def H(u: Array) -> Array:
         c = np.ascontiguousarray(np.asarray(cost(x, u), dtype=float).reshape(-1))
         f = np.ascontiguousarray(np.asarray(dynamics(x, u), dtype=float).reshape(n, -1))
-        return _upwind_h_kernel(c, f, Vf, *w, np.empty(Vf.size)).reshape(x.shape[1:])
+        h = _upwind_h_kernel(c, f, Vf, *w, np.empty(Vf.size))
+        result: Array = h.reshape(x.shape[1:])
+        return result
 
     return H

@@ -804,7 +804,7 @@ class StencilSystem:
 
     @property
     def size(self) -> int:
-        return self.S.shape[0]
+        return int(self.S.shape[0])
 
     @property
     def diagonal(self) -> Array:
@@ -844,7 +844,8 @@ class StencilSystem:
         out = _matvec(self.S, self.offsets, x, np.empty_like(x))
         if self.has_seam:
             _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, 1.0)
-        return out
+        result: Array = out
+        return result
 
     def residual(self, x: Array, b: Array) -> Array:
         """``b - M @ x``."""
@@ -853,7 +854,8 @@ class StencilSystem:
                         np.empty_like(x))
         if self.has_seam:
             _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, -1.0)
-        return out
+        result: Array = out
+        return result
 
     def to_csr(self) -> sp.csr_matrix:
         """The matrix in CSR form (seam entries included; zero off-diagonals dropped)."""
@@ -1494,11 +1496,14 @@ def _solve_eisenstat(
         wr, wc, wv = ilu.seam_rows, ilu.seam_cols, ilu.seam_vals
 
         def op(v: Array, out: Array) -> Array:
-            return _eisenstat_seam(Lh, Uh, strides, c, wr, wc, wv, v, t, yb, out)
+            result: Array = _eisenstat_seam(
+                Lh, Uh, strides, c, wr, wc, wv, v, t, yb, out)
+            return result
     else:
 
         def op(v: Array, out: Array) -> Array:
-            return _eisenstat(Lh, Uh, strides, c, v, t, yb, out)
+            result: Array = _eisenstat(Lh, Uh, strides, c, v, t, yb, out)
+            return result
 
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:

@@ -297,7 +297,8 @@ def penalty_field(grid: Grid, sigma: ArrayLike | None, danger: ArrayLike | None)
     if not np.all(np.isfinite(sig)) or np.any(sig < 0):
         raise ValueError("`sigma` must be finite and non-negative")
     mask = np.ones(grid.shape, bool) if danger is None else _mask(grid, danger)
-    return np.broadcast_to(sig, grid.shape) * mask
+    result: Array = np.broadcast_to(sig, grid.shape) * mask
+    return result
 
 
 def _mask(grid: Grid, danger: ArrayLike) -> NDArray[np.bool_]:
