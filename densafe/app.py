@@ -4,17 +4,27 @@ The library does the work; this module wires a scenario to the synthesis, the Mo
 check, the files and the figures, for any system, and prints a short summary. The library
 never imports this module.
 
-A run's folder holds ``result.npz`` (``axis_k``, ``periodic``, ``policy`` of shape
+A run's folder holds one run's files, written together after the synthesis and the
+verification: ``result.npz`` (``axis_k``, ``periodic``, ``policy`` of shape
 ``(m, *grid)``, ``value``, ``density``, ``sigma``, ``danger``) with its ``result.json``,
-``scenario.json`` (the resolved scenario), ``report.json``/``report.md``, ``verify.json``
-and the figures.
+``scenario.json`` (the resolved scenario), ``verify.json``, ``report.json``/``report.md``
+and the figures; the JSON files carry the run id, and ``run.json``, written last, holds the
+run id and the sha256 of every file of the set. ``checkpoint.npz``/``.json`` are the latest
+synthesis' checkpoint (for ``--resume``), not part of the set. ``.densafe.lock`` is the
+folder's lock: one ``densafe run`` or ``verify`` at a time.
 """
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
+import os
+import tempfile
 import time
-from collections.abc import Sequence
+import uuid
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,16 +32,28 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from densafe.io import atomic_savez, atomic_write_json, atomic_write_text
+from densafe.io import (
+    TMP_SUFFIX,
+    atomic_savez,
+    atomic_write_json,
+    atomic_write_text,
+    remove_orphans,
+)
 from densafe.policy import GridPolicy
 from densafe.scenario import Scenario, load_scenario
-from densafe.synthesis import SynthesisResult, load, synthesize
+from densafe.synthesis import CHECKPOINT, SynthesisResult, load, synthesize
 
-__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "run", "run_verify", "verify_scenario",
-           "representative_runs", "ToyResult", "run_toy"]
+__all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERRUPTED", "run", "run_verify",
+           "verify_scenario", "representative_runs", "folder_lock", "read_manifest",
+           "FolderBusyError", "Interrupted", "ToyResult", "run_toy"]
 
 Array = NDArray[np.float64]
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+LOCK_FILE = ".densafe.lock"  # flock'ed by the process that writes the folder
+MANIFEST = "run.json"  # written last: the run id and the sha256 of each file of the set
+MANIFEST_FORMAT = "densafe.run/1"
+RUN_FILES = ("result.npz", "result.json", "scenario.json", "verify.json", "report.json",
+             "report.md")
 N_SAMPLE_RUNS = 12  # trajectories per controller in the figure
 
 
@@ -188,11 +210,152 @@ def _figures(sc: Scenario, res: SynthesisResult, out: Path) -> list[str]:
     return files
 
 
+# ---------------------------------------------------------------------- the run folder
+class FolderBusyError(RuntimeError):
+    """Another ``densafe`` process holds the run folder's lock."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during a run; the message says where the checkpoint is."""
+
+
+def _check_out(out_dir: Path) -> None:
+    """Refuse an output folder that cannot be one, before any work (``--out`` named)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"`--out` {out_dir}: is a file, not a folder")
+    anc = out_dir
+    while not anc.exists():
+        if anc.parent == anc:
+            break
+        anc = anc.parent
+    if anc.exists() and not anc.is_dir():
+        raise ValueError(f"`--out` {out_dir}: {anc} is a file, not a folder")
+    # a probe, not os.access: root passes os.access on a read-only file system
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".densafe-probe.", suffix=TMP_SUFFIX, dir=anc)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise ValueError(f"`--out` {out_dir}: cannot write in {anc} "
+                         f"({err.strerror or type(err).__name__})") from err
+
+
+@contextmanager
+def folder_lock(folder: str | Path) -> Iterator[Path]:
+    """Hold the run folder's lock (``.densafe.lock``, an advisory ``flock``) while inside.
+
+    The lock file records the holder's pid. The operating system drops the lock when the
+    holder exits, however it exits (``kill -9`` included), so a stale lock never blocks.
+
+    Raises
+    ------
+    FolderBusyError
+        When another process holds it; the message names the lock file and the pid.
+    """
+    d = Path(folder)
+    lock = d / LOCK_FILE
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        try:
+            pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
+        finally:
+            os.close(fd)
+        raise FolderBusyError(
+            f"{d} is in use by another densafe run (pid {pid}, lock {lock}): wait for it to "
+            "finish or choose another --out") from None
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        yield lock
+    finally:
+        try:
+            os.ftruncate(fd, 0)
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _new_run_id() -> str:
+    return time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
+
+
+def _write_manifest(d: Path, run_id: str, system: str, files: Sequence[str]) -> None:
+    """``run.json``, written last: the run id and the sha256 of every file of the set."""
+    atomic_write_json(d / MANIFEST, {
+        "format": MANIFEST_FORMAT, "run_id": run_id, "system": system,
+        "files": {f: _sha256(d / f) for f in files},
+    })
+
+
+def read_manifest(folder: str | Path) -> dict[str, Any]:
+    """The checked ``run.json`` of a run folder: every file it lists is there, unchanged.
+
+    Raises
+    ------
+    ValueError
+        No manifest (an unfinished or foreign folder), an unreadable one, or a file that is
+        missing or differs from the one the run wrote (named).
+    """
+    d = Path(folder)
+    mp = d / MANIFEST
+    if not mp.is_file():
+        raise ValueError(f"{d}: no {MANIFEST}: not the folder of a finished `densafe run` "
+                         "(interrupted, or written by another version); run it again")
+    try:
+        man = json.loads(mp.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{mp}: not a valid run manifest ({err})") from err
+    if not isinstance(man, dict) or man.get("format") != MANIFEST_FORMAT or not isinstance(
+            man.get("run_id"), str) or not isinstance(man.get("files"), dict):
+        raise ValueError(f"{mp}: not a densafe run manifest ({MANIFEST_FORMAT})")
+    for name, digest in man["files"].items():
+        f = d / name
+        if not f.is_file():
+            raise ValueError(f"{f}: missing, but run {man['run_id']} wrote it ({mp})")
+        if _sha256(f) != digest:
+            raise ValueError(f"{f}: changed since run {man['run_id']} wrote it (its sha256 is "
+                             f"not the one in {mp}): the files do not belong together")
+    return man
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+
+
+def _check_sizes(sc: Scenario, samples: int) -> None:
+    """Fail fast on the verification's size (steps per run, run-steps, memory)."""
+    from densafe.verify import check_size
+
+    g = sc.grid()
+    check_size(samples, g.ndim, len(sc.system.problem(sc.params).u_lo), dt=sc.verify.dt,
+               horizon=sc.verify.horizon, chunk=sc.verify.chunk)
+
+
 # ---------------------------------------------------------------------- run
 def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence[str] = (),
         resume: bool = False, progress: bool = True, figures: bool = True,
         verify_samples: int | None = None) -> int:
     """``densafe run``: Algorithm 1 on a scenario, then verification, files and figures.
+
+    Everything is validated before anything is written. The folder is locked for the
+    run (:func:`folder_lock`), the leftovers of interrupted writes are removed, and the
+    run's files are written only after synthesis and verification, as one set:
+    ``scenario.json``, ``verify.json`` and ``report.json`` carry the run id, and
+    ``run.json`` (written last) holds the run id and the sha256 of every file of the set.
+    Files of an earlier run that this run does not write again are removed.
 
     Parameters
     ----------
@@ -204,42 +367,76 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
         ``section.key=value`` (as ``--set``).
     resume : bool
         Continue from the checkpoint in ``out``.
+    verify_samples : int, optional
+        Runs of the verification (default: the scenario's ``verify.samples``).
 
     Returns
     -------
     int
         0 converged and verified safe; 1 not converged or some ``u*`` run unsafe.
-        Bad input raises ValueError (the CLI's exit code 2).
+
+    Raises
+    ------
+    ValueError, TypeError, OSError, MemoryError
+        Bad input or an unusable folder (the CLI's exit code 2).
+    FolderBusyError
+        Another run holds the folder (exit code 2).
+    Interrupted
+        Ctrl-C or SIGTERM; the checkpoint is in ``out`` (exit code 130).
     """
     t0 = time.perf_counter()
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, overrides)
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"`--out` {out_dir} is a file, not a folder")
-    if resume and not (out_dir / "checkpoint.npz").exists():
-        raise FileNotFoundError(f"--resume: no checkpoint.npz in {out_dir}")
+    _check_out(out_dir)
+    if resume and not (out_dir / f"{CHECKPOINT}.npz").exists():
+        raise FileNotFoundError(f"--resume: no {CHECKPOINT}.npz in {out_dir}")
+    n_ver = sc.verify.samples if verify_samples is None else int(verify_samples)
+    if n_ver < 1:
+        raise ValueError(f"`verify_samples` must be a positive integer, got {n_ver}")
+    _check_sizes(sc, n_ver)
     problem = sc.problem()
     grid = sc.grid()
     out_dir.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out_dir):
+        remove_orphans(out_dir)
+        return _run_locked(sc, problem, grid, out_dir, resume, progress, figures, n_ver, t0)
+
+
+def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bool,
+                progress: bool, figures: bool, n_ver: int, t0: float) -> int:
     print(f"densafe run {sc.name}: grid {grid.shape} ({grid.size} nodes"
           f"{', periodic ' + str(list(grid.periodic)) if grid.any_periodic else ''}), "
           f"density = {sc.synthesis.density}, step = {sc.synthesis.step}, out = {out_dir}")
-    res = _synthesize(sc, problem, out_dir, resume, progress)
+    ck = out_dir / f"{CHECKPOINT}.npz"
+    try:
+        res = _synthesize(sc, problem, out_dir, resume, progress)
+    except KeyboardInterrupt as err:
+        where = (f"checkpoint in {ck}; continue with `densafe run ... --out {out_dir} "
+                 "--resume`" if ck.exists() else "no checkpoint was written")
+        raise Interrupted(f"interrupted during the synthesis: {where}") from err
     t_syn = time.perf_counter() - t0
-    # the scenario and the result are written together, after the synthesis
-    atomic_write_json(out_dir / "scenario.json", sc.to_dict())
-    res.save(out_dir / "result.npz")
     print(res.message)
-    figs = _figures(sc, res, out_dir) if figures else []
     t1 = time.perf_counter()
-    n_ver = sc.verify.samples if verify_samples is None else verify_samples
     print(f"verifying u* and u0 on {n_ver} runs from phi_+ (RK4, dt = {sc.verify.dt} s, "
           f"{sc.verify.horizon} s) ...")
-    ver = verify_scenario(sc, res.controller(), samples=n_ver, progress=progress)
+    try:
+        ver = verify_scenario(sc, res.controller(), samples=n_ver, progress=progress)
+    except KeyboardInterrupt as err:
+        raise Interrupted(f"interrupted during the verification: nothing of this run was "
+                          f"written but its final checkpoint {ck}") from err
     t_ver = time.perf_counter() - t1
-    atomic_write_json(out_dir / "verify.json", ver)
+    run_id = _new_run_id()
     code = _exit_code(res.converged, ver)
+    # the set is written now, in one go: first the old manifest goes, so that a folder
+    # caught half-written has none and `densafe verify` refuses it
+    old = _old_files(out_dir)
+    (out_dir / MANIFEST).unlink(missing_ok=True)
+    res.save(out_dir / "result.npz")
+    atomic_write_json(out_dir / "scenario.json", {"run_id": run_id} | sc.to_dict())
+    figs = _figures(sc, res, out_dir) if figures else []
+    atomic_write_json(out_dir / "verify.json", {"run_id": run_id} | ver)
     report = {
+        "run_id": run_id,
         "system": sc.name,
         "source": sc.source,
         "converged": res.converged,
@@ -257,47 +454,125 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
     }
     atomic_write_json(out_dir / "report.json", report)
     atomic_write_text(out_dir / "report.md", _report_md(report))
+    files = [*RUN_FILES, *figs]
+    for f in old - set(files):  # an earlier run's file this run does not write again
+        (out_dir / f).unlink(missing_ok=True)
+    _write_manifest(out_dir, run_id, sc.name, files)
     print("\n".join(_verify_lines(ver)))
-    print(f"wrote {out_dir}: result.npz, scenario.json, report.json, report.md, verify.json "
-          f"and {len(figs)} figures in {time.perf_counter() - t0:.0f} s; exit {code}")
+    print(f"wrote {out_dir} (run {run_id}): {', '.join(RUN_FILES)} and {len(figs)} figures "
+          f"in {time.perf_counter() - t0:.0f} s; exit {code}")
     return code
+
+
+def _old_files(d: Path) -> set[str]:
+    """The files the folder's previous run listed in its manifest (empty if none)."""
+    try:
+        man = _read_json(d / MANIFEST)
+    except (OSError, ValueError):
+        return set()
+    files = man.get("files") if isinstance(man, dict) else None
+    return {f for f in files if isinstance(f, str) and "/" not in f and f not in (
+        MANIFEST, LOCK_FILE)} if isinstance(files, dict) else set()
 
 
 def run_verify(directory: str | Path, *, samples: int | None = None, seed: int | None = None,
                progress: bool = True) -> int:
     """``densafe verify DIR``: the Monte Carlo check of a saved run, for any system.
 
-    Returns 0 when no ``u*`` run was unsafe, 1 otherwise.
+    Before simulating anything it checks that the folder holds one run's files: the
+    manifest ``run.json`` lists them with their sha256 and run id, and the result's
+    fingerprint (the scenario it was computed for, in ``result.json``) equals the
+    ``scenario.json`` beside it.
+
+    Returns
+    -------
+    int
+        0 when no ``u*`` run was unsafe, 1 otherwise.
+
+    Raises
+    ------
+    ValueError
+        A folder whose files do not belong together, or bad sizes (exit code 2).
     """
     d = Path(directory)
+    if not d.is_dir():
+        raise ValueError(f"{d}: not a run folder" + (" (a file)" if d.exists() else ""))
     scen = d / "scenario.json"
     if not scen.exists():
         raise FileNotFoundError(f"{d}: no scenario.json (run `densafe run SCENARIO --out {d}` "
                                 "first)")
+    with folder_lock(d):
+        remove_orphans(d)
+        return _verify_locked(d, scen, samples, seed, progress)
+
+
+def _verify_locked(d: Path, scen: Path, samples: int | None, seed: int | None,
+                   progress: bool) -> int:
+    man = read_manifest(d)
+    run_id = man["run_id"]
+    for name in ("scenario.json", "result.npz", "result.json"):
+        if name not in man["files"]:
+            raise ValueError(f"{d / MANIFEST}: run {run_id} lists no {name}")
+    doc = _read_json(scen)
+    if not isinstance(doc, dict) or doc.get("run_id") != run_id:
+        raise ValueError(f"{scen}: run id {doc.get('run_id') if isinstance(doc, dict) else None}"
+                         f" is not {run_id} of {d / MANIFEST}")
     sc = load_scenario(scen)
     res = load(d / "result.npz")
-    if res.parameters and json.loads(json.dumps(res.parameters)) != json.loads(
-            json.dumps(sc.to_dict())):
-        raise ValueError(f"{d}: result.npz was not computed for the scenario.json beside it")
+    if not res.parameters:
+        raise ValueError(f"{d / 'result.json'}: no `parameters`: cannot tell which scenario "
+                         "result.npz was computed for")
+    # the result's fingerprint: the problem it solved and the settings it ran with
+    want = json.loads(json.dumps(sc.problem_dict()))
+    got = json.loads(json.dumps(res.parameters))
+    if got == want:
+        want = json.loads(json.dumps(sc.to_dict()["synthesis"]))
+        got = json.loads(json.dumps(res.settings))
+        got, want = {"synthesis": got}, {"synthesis": want}
+    if got != want:
+        raise ValueError(f"{d}: result.npz was not computed for the scenario.json beside it "
+                         f"({_first_difference(got, want)})")
     if res.grid.shape != sc.grid().shape:
         raise ValueError(f"{d}: result.npz's grid {res.grid.shape} is not scenario.json's "
                          f"{sc.grid().shape}")
-    n = sc.verify.samples if samples is None else samples
-    print(f"densafe verify {sc.name}: {n} runs from phi_+ under u* and u0 (RK4, dt = "
-          f"{sc.verify.dt} s, {sc.verify.horizon} s)")
-    ver = verify_scenario(sc, GridPolicy(res.grid, res.policy), samples=samples, seed=seed,
+    n = sc.verify.samples if samples is None else int(samples)
+    if n < 1:
+        raise ValueError(f"`--samples` must be a positive integer, got {n}")
+    if seed is not None and (int(seed) != seed or seed < 0):
+        raise ValueError(f"`--seed` must be a non-negative integer, got {seed!r}")
+    _check_sizes(sc, n)
+    print(f"densafe verify {sc.name} (run {run_id}): {n} runs from phi_+ under u* and u0 "
+          f"(RK4, dt = {sc.verify.dt} s, {sc.verify.horizon} s)")
+    ver = verify_scenario(sc, GridPolicy(res.grid, res.policy), samples=n, seed=seed,
                           progress=progress)
-    atomic_write_json(d / "verify.json", ver)
     rp = d / "report.json"
-    if rp.exists():
-        report = json.loads(rp.read_text())
+    report = _read_json(rp) if "report.json" in man["files"] else None
+    (d / MANIFEST).unlink()
+    atomic_write_json(d / "verify.json", {"run_id": run_id} | ver)
+    if isinstance(report, dict):
         report["verification"] = ver
         report["verified_safe"] = ver["controllers"]["u*"]["n_unsafe"] == 0
         report["exit_code"] = _exit_code(bool(report.get("converged")), ver)
         atomic_write_json(rp, report)
         atomic_write_text(d / "report.md", _report_md(report))
+    files = list(man["files"])
+    if "verify.json" not in files:
+        files.append("verify.json")
+    _write_manifest(d, run_id, sc.name, files)
     print("\n".join(_verify_lines(ver)))
     return EXIT_OK if ver["controllers"]["u*"]["n_unsafe"] == 0 else EXIT_FAILED
+
+
+def _first_difference(a: Any, b: Any, path: str = "") -> str:
+    """The first key where ``a`` (the result's) and ``b`` (scenario.json's) differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            key = f"{path}.{k}" if path else str(k)
+            if k not in a or k not in b:
+                return f"`{key}` is only in {'the scenario' if k in b else 'the result'}"
+            if a[k] != b[k]:
+                return _first_difference(a[k], b[k], key)
+    return f"`{path}`: result {a!r}, scenario {b!r}"
 
 
 # ---------------------------------------------------------------------- the toy (Fig. 3)

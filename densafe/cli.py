@@ -1,15 +1,40 @@
 """``densafe``: the command line. Thin: it parses, calls the app layer, prints.
 
-Exit codes: 0 converged and verified safe; 1 not converged, or some ``u*`` run unsafe;
-2 bad input (one line on stderr, no traceback); 130 interrupted.
+Exit codes
+----------
+0
+    Converged, and the verification found no unsafe ``u*`` run (``densafe verify``: no
+    unsafe ``u*`` run).
+1
+    Not converged, or the verification found an unsafe ``u*`` run.
+2
+    Bad input or an expected fault, said in one line on stderr that names the file or the
+    argument (no traceback): invalid scenario or option, an unusable ``--out``, a corrupt
+    or foreign result or checkpoint, a folder whose files do not belong to one run, a
+    folder locked by another run, a size that does not fit in memory or time.
+130
+    Interrupted (Ctrl-C or SIGTERM); the message says where the checkpoint is.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
-from collections.abc import Sequence
+import zipfile
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, NoReturn
+
+EXIT_BAD_INPUT, EXIT_INTERRUPTED = 2, 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (naming the argument) and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _positive_int(text: str) -> int:
@@ -72,7 +97,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from densafe.app import run
 
     out = args.out if args.out is not None else Path("out") / Path(str(args.scenario)).stem
-    return run(args.scenario, out, overrides=args.set or (), resume=args.resume,
+    sets = list(args.set or ())
+    if args.seed is not None:
+        sets.append(f"synthesis.seed={args.seed}")
+    return run(args.scenario, out, overrides=sets, resume=args.resume,
                progress=not args.quiet)
 
 
@@ -101,7 +129,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="densafe",
         description="Safe controllers from density functions (Chen, Singletary, Ames).",
     )
@@ -130,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override one key, e.g. --set grid.shape=[21,15,12] (repeatable)")
     r.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    r.add_argument("--seed", type=_nonneg_int, default=None,
+                   help="seed of the synthesis (sets synthesis.seed)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=_cmd_run)
 
@@ -154,20 +184,59 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+#: The expected faults: each is one line on stderr and exit code 2.
+EXPECTED_FAULTS: tuple[type[BaseException], ...] = (
+    ValueError, TypeError, OSError, MemoryError, EOFError, zipfile.BadZipFile, KeyError,
+    RuntimeError)
+
+
+def _one_line(err: BaseException) -> str:
+    msg = str(err) if not isinstance(err, KeyError) else f"missing key {err}"
+    if isinstance(err, OSError):
+        text = err.strerror or msg
+        if err.filename is not None and str(err.filename) not in text:
+            text = f"{err.filename}: {text}"
+        msg = text
+    msg = msg.strip() or type(err).__name__
+    first = msg.splitlines()[0]
+    if isinstance(err, MemoryError) and "memory" not in first.lower():
+        first = f"out of memory: {first}"
+    return first
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the command as Ctrl-C does (a checkpoint, exit 130), main thread only."""
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
     try:
-        return int(args.func(args))
-    except (ValueError, TypeError, OSError, MemoryError) as err:
-        msg = str(err) or type(err).__name__
-        if isinstance(err, OSError) and err.filename is not None and str(err.filename) not in msg:
-            msg = f"{err.filename}: {msg}"
-        print(f"densafe {args.command}: error: {msg.splitlines()[0] if msg else msg}",
-              file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"densafe {args.command}: interrupted", file=sys.stderr)
-        return 130
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``densafe`` with ``argv``; returns the exit code (module docstring)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad argument (2, one line already printed)
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+    try:
+        with _sigterm_as_interrupt():
+            return int(args.func(args))
+    except KeyboardInterrupt as err:
+        detail = str(err) if str(err) and not str(err).startswith("signal") else "interrupted"
+        print(f"densafe {args.command}: {detail}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except EXPECTED_FAULTS as err:
+        print(f"densafe {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -55,6 +55,7 @@ import numpy as np
 
 from densafe.grid import Grid
 from densafe.problem import SafeControlProblem
+from densafe.resources import MAX_STEPS
 from densafe.supply import TruncatedGaussian
 from densafe.systems import System, load_system, params_to_dict
 
@@ -137,9 +138,17 @@ class VerifySettings:
         object.__setattr__(self, "chunk", _int("verify.chunk", self.chunk, 1))
         if not isinstance(self.clip_input, bool):
             raise _fail("verify.clip_input", f"must be true or false, got {self.clip_input!r}")
-        if self.horizon / self.dt > 1e8:
-            raise _fail("verify.dt", f"gives {self.horizon / self.dt:.3g} steps per run "
-                        "(at most 1e8)")
+        from densafe.verify import MAX_RUN_STEPS
+
+        steps = self.horizon / self.dt
+        if not steps <= MAX_STEPS:
+            raise _fail("verify.dt", f"= {self.dt:g} s gives {steps:.3g} steps per run over "
+                        f"`verify.horizon` = {self.horizon:g} s, more than the limit "
+                        f"{MAX_STEPS:.0e}: use a larger step or a shorter horizon")
+        if not self.samples * steps <= MAX_RUN_STEPS:
+            raise _fail("verify.samples", f"= {self.samples} runs of {steps:.3g} steps "
+                        f"(`verify.horizon` / `verify.dt`) is {self.samples * steps:.3g} steps"
+                        f" in all, more than the limit {MAX_RUN_STEPS:.0e}")
 
 
 @dataclass(frozen=True)
@@ -238,7 +247,15 @@ class Scenario:
             raise ValueError(f"system {self.system.source}: problem(params) must return a "
                              "SafeControlProblem")
         return dataclasses.replace(base, kappa=self.kappa, supply=self.supply(),
-                                   parameters=self.to_dict())
+                                   parameters=self.problem_dict())
+
+    def problem_dict(self) -> dict[str, Any]:
+        """The problem's part of :meth:`to_dict` (``system``, ``grid``, ``supply``): the
+        problem's description, which a checkpoint and a result are fingerprinted with
+        (the synthesis settings are fingerprinted on their own, and ``verify`` changes
+        neither)."""
+        d = self.to_dict()
+        return {k: d[k] for k in ("system", "grid", "supply")}
 
     def nominal(self) -> Any:
         """The nominal controller ``u0``."""
@@ -369,6 +386,10 @@ def _synthesis_section(t: Any) -> Any:
         return cls(**tab)
     except (TypeError, ValueError) as err:
         msg = str(err)
+        for name in names:  # the library names its field; the scenario's key is synthesis.X
+            if msg.startswith(f"`{name}`"):
+                msg = f"`synthesis.{name}`" + msg[len(name) + 2:]
+                break
         raise ValueError(msg if "synthesis." in msg else f"`[synthesis]`: {msg}") from err
 
 
@@ -407,9 +428,14 @@ def scenario_from_dict(doc: Mapping[str, Any], source: str = "<dict>",
     verify = _verify_section(doc.get("verify", {}))
     for k in range(n):
         if not periodic[k] and (lo[k] > supply["lo"][k] or hi[k] < supply["hi"][k]):
+            lost = TruncatedGaussian(mean=supply["mean"], cov=supply["cov"], lo=supply["lo"],
+                                     hi=supply["hi"]).fraction_outside(
+                Grid(lo, hi, shape, periodic=list(periodic)))
             raise _fail("grid.lo" if lo[k] > supply["lo"][k] else "grid.hi",
                         f"must contain X0 = [supply.lo, supply.hi]; axis {k}: grid "
-                        f"[{lo[k]}, {hi[k]}] vs X0 [{supply['lo'][k]}, {supply['hi'][k]}]")
+                        f"[{lo[k]}, {hi[k]}] vs X0 [{supply['lo'][k]}, {supply['hi'][k]}]: "
+                        f"{100 * lost:.3g}% of the supply's mass Phi_+ would be lost outside "
+                        "the grid")
     base = system.problem(params)
     if not isinstance(base, SafeControlProblem):
         raise ValueError(f"system {system.source}: problem(params) must return a "
@@ -538,7 +564,10 @@ def load_scenario(spec: str | Path, overrides: Sequence[str] = ()) -> Scenario:
         if not path.is_file():
             raise ValueError(f"scenario {s!r}: neither a shipped name "
                              f"({', '.join(list_scenarios())}) nor a file")
-    doc = _resolve(_read(path))
+    raw = _read(path)
+    if path.suffix == ".json":
+        raw.pop("run_id", None)  # the run id `densafe run` writes into scenario.json
+    doc = _resolve(raw)
     for o in overrides:
         key, value = parse_override(o)
         _apply(doc, key, value)

@@ -8,11 +8,16 @@ A supply is a nonnegative function ``phi_+(x)`` with total rate ``Phi_+ = int ph
   ``(n, *b) -> b``;
 - ``total``: ``Phi_+``;
 - ``on_grid(grid)``: ``phi_+`` at the grid nodes, shape ``grid.shape``; a ValueError naming
-  ``supply`` when none of its mass lies inside the grid.
+  ``supply`` when none of its mass lies inside the grid, and a
+  :class:`SupplyOutsideGridWarning` with the fraction lost when more than
+  :data:`OUTSIDE_WARN` of ``Phi_+`` lies outside the grid's box (it is dropped);
+- ``fraction_outside(grid)``: that fraction (exact for the Gaussians, the share of samples
+  for :class:`SampleSupply`).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -27,8 +32,17 @@ __all__ = [
     "TruncatedGaussian",
     "Mixture",
     "SampleSupply",
+    "SupplyOutsideGridWarning",
+    "OUTSIDE_WARN",
     "as_generator",
 ]
+
+#: Fraction of ``Phi_+`` outside the grid above which :meth:`Supply.on_grid` warns.
+OUTSIDE_WARN = 1e-3
+
+
+class SupplyOutsideGridWarning(UserWarning):
+    """Part of the supply's mass lies outside the grid's box and is dropped."""
 
 Array = NDArray[np.float64]
 
@@ -69,7 +83,34 @@ class Supply:
             If the grid's dimension differs, or the supply has no mass at any node.
         """
         self._check_grid(grid)
-        return self._check_mass(grid, np.asarray(self._on_grid_raw(grid), dtype=float))
+        phi = self._check_mass(grid, np.asarray(self._on_grid_raw(grid), dtype=float))
+        lost = self.fraction_outside(grid)
+        if lost > OUTSIDE_WARN:
+            warnings.warn(
+                f"`supply`: {100 * lost:.3g}% of its mass Phi_+ lies outside the grid's box "
+                f"(lo {grid.lo.tolist()}, hi {grid.hi.tolist()}) and is dropped: widen the "
+                "grid to contain the supply", SupplyOutsideGridWarning, stacklevel=2)
+        return phi
+
+    def fraction_outside(self, grid: Grid) -> float:
+        """The fraction of ``Phi_+`` outside the grid's box (periodic axes hold all of it).
+
+        The base class estimates it from 20 000 samples (seed 0); subclasses give it
+        exactly where they can. Returns NaN when the supply cannot be sampled.
+        """
+        self._check_grid(grid)
+        try:
+            x = self.sample(20_000, np.random.default_rng(0))
+        except NotImplementedError:
+            return float("nan")
+        return float(1.0 - np.mean(grid.contains(x)))
+
+    @staticmethod
+    def _grid_box(grid: Grid) -> tuple[Array, Array]:
+        """The grid's box with periodic axes unbounded."""
+        per = np.asarray(grid.periodic, dtype=bool)
+        return (np.where(per, -np.inf, np.asarray(grid.lo, float)),
+                np.where(per, np.inf, np.asarray(grid.hi, float)))
 
     def _on_grid_raw(self, grid: Grid) -> Array:
         return np.asarray(self.pdf(grid.points()), dtype=float)
@@ -169,6 +210,27 @@ class Gaussian(Supply):
     def pdf(self, x: ArrayLike) -> Array:
         return self.intensity * self._density(self._states(x))
 
+    def _probability(self, lo: Array, hi: Array) -> float:
+        """``P(lo <= X <= hi)`` under ``N(mean, cov)`` (exact; infinite bounds allowed)."""
+        if np.any(lo >= hi):
+            return 0.0
+        sd = np.sqrt(np.diag(self.cov))
+        if bool(np.all(self.cov == np.diag(np.diag(self.cov)))):
+            a, b = (lo - self.mean) / sd, (hi - self.mean) / sd
+            upper = special.ndtr(b) - special.ndtr(a)
+            lower = special.ndtr(-a) - special.ndtr(-b)
+            return float(np.prod(np.where(a > 0, lower, upper)))
+        # the CDF routine takes finite limits: 40 standard deviations is all of the mass
+        lo_f = np.maximum(lo, self.mean - 40 * sd)
+        hi_f = np.minimum(hi, self.mean + 40 * sd)
+        mvn = stats.multivariate_normal(mean=self.mean, cov=self.cov)
+        return float(mvn.cdf(hi_f, lower_limit=lo_f))
+
+    def fraction_outside(self, grid: Grid) -> float:
+        self._check_grid(grid)
+        glo, ghi = self._grid_box(grid)
+        return float(min(1.0, max(0.0, 1.0 - self._probability(glo, ghi))))
+
 
 class TruncatedGaussian(Gaussian):
     """``nu * N(x | mean, cov)`` restricted to the box ``[lo, hi]`` (Sec. V), zero outside.
@@ -221,6 +283,12 @@ class TruncatedGaussian(Gaussian):
             f"TruncatedGaussian(mean={self.mean.tolist()}, cov={self.cov.tolist()}, "
             f"lo={self.lo.tolist()}, hi={self.hi.tolist()}, intensity={self.intensity})"
         )
+
+    def fraction_outside(self, grid: Grid) -> float:
+        self._check_grid(grid)
+        glo, ghi = self._grid_box(grid)
+        kept = self._probability(np.maximum(self.lo, glo), np.minimum(self.hi, ghi))
+        return float(min(1.0, max(0.0, 1.0 - kept / self.probability)))
 
     def _box_probability(self) -> float:
         sd = np.sqrt(np.diag(self.cov))
@@ -358,6 +426,11 @@ class Mixture(Supply):
         ]
         return np.asarray(sum(parts), dtype=float)
 
+    def fraction_outside(self, grid: Grid) -> float:
+        self._check_grid(grid)
+        parts = [c.fraction_outside(grid) for c in self.components]
+        return float(np.dot(self._p, parts))
+
     def sample(self, N: int, rng: np.random.Generator | int | None = None) -> Array:
         N = self._count(N)
         gen = as_generator(rng)
@@ -404,6 +477,11 @@ class SampleSupply(Supply):
             "`supply` is a SampleSupply: it has no density; use on_grid() or a method that "
             "only samples (KDE)"
         )
+
+    def fraction_outside(self, grid: Grid) -> float:
+        """The share of the samples outside the grid's box (exact for this supply)."""
+        self._check_grid(grid)
+        return float(1.0 - np.mean(grid.contains(self.samples)))
 
     def _on_grid_raw(self, grid: Grid) -> Array:
         """Cloud-in-cell deposit of the samples' rates, without the mass check."""

@@ -37,12 +37,15 @@ from scipy import stats
 from densafe.grid import Grid, interp_point
 from densafe.policy import GridPolicy
 from densafe.problem import QuadraticCost, SafeControlProblem
+from densafe.resources import check_memory, check_steps
 
 __all__ = ["CompiledSystem", "ControllerReport", "RunSummary", "VerificationReport",
-           "clopper_pearson", "simulate", "trajectories", "verify"]
+           "check_size", "clopper_pearson", "simulate", "trajectories", "verify"]
 
 Array = NDArray[np.float64]
-MAX_STEPS = 10**8  # per run: a horizon / dt beyond this is refused, not attempted
+#: Most time steps of all runs of one verification together (``samples * horizon / dt``):
+#: beyond it the check would run for hours, so it is refused, not attempted.
+MAX_RUN_STEPS = 10**10
 ENGINES = ("auto", "compiled", "vectorized")
 
 
@@ -428,12 +431,62 @@ def _steps(dt: float, horizon: float) -> int:
         raise ValueError(f"`dt` must be positive and finite, got {dt!r}")
     if not (isinstance(horizon, int | float) and math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"`horizon` must be positive and finite, got {horizon!r}")
-    n = int(round(horizon / dt))
+    steps = horizon / dt
+    check_steps(steps, f"a run of `horizon` = {horizon:g} s at `dt` = {dt:g} s")
+    n = int(round(steps))
     if n < 1:
         raise ValueError(f"`horizon` ({horizon}) must be at least one step `dt` ({dt})")
-    if n > MAX_STEPS:
-        raise ValueError(f"`horizon` / `dt` = {n} steps per run is more than {MAX_STEPS}")
     return n
+
+
+def verify_bytes(samples: int, n: int, m: int, chunk: int) -> int:
+    """Estimated peak bytes of :func:`verify` with ``samples`` runs of ``n`` states and ``m``
+    inputs: the initial states and per-run summaries of every run (twice: the parts and
+    their concatenation), and the RK4 work arrays of one chunk."""
+    per_run = 8 * n + 2 * (8 * n + 3 * 8 + 5)
+    per_chunk_run = 8 * (12 * n + 6 * m + 8)
+    return int(samples) * per_run + min(int(chunk), int(samples)) * per_chunk_run
+
+
+def check_size(samples: int, n: int, m: int, *, dt: float, horizon: float,
+               chunk: int = 2_000) -> int:
+    """Refuse, before any work, a verification too long or too large for this machine.
+
+    Parameters
+    ----------
+    samples, n, m : int
+        Runs, states and inputs.
+    dt, horizon, chunk :
+        As :func:`verify`.
+
+    Returns
+    -------
+    int
+        The steps per run.
+
+    Raises
+    ------
+    ValueError
+        More than :data:`densafe.resources.MAX_STEPS` steps per run, or more than
+        :data:`MAX_RUN_STEPS` steps of all runs together (naming ``dt``/``horizon``/
+        ``samples``).
+    MemoryError
+        The estimate (:func:`verify_bytes`) above the available memory, in the message.
+    """
+    if not (isinstance(samples, int | np.integer) and samples >= 1):
+        raise ValueError(f"`samples` must be a positive integer, got {samples!r}")
+    if not (isinstance(chunk, int | np.integer) and chunk >= 1):
+        raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}")
+    steps = _steps(dt, horizon)
+    total = float(samples) * steps
+    if total > MAX_RUN_STEPS:
+        raise ValueError(
+            f"verification of `samples` = {samples} runs of {steps} steps (`horizon` "
+            f"{horizon:g} s / `dt` {dt:g} s) asks for {total:.3g} steps in all, more than the "
+            f"limit {MAX_RUN_STEPS:.0e}: use fewer samples, a larger dt or a shorter horizon")
+    check_memory(verify_bytes(samples, n, m, chunk),
+                 f"verification of `samples` = {samples:,} runs of {n} states")
+    return steps
 
 
 def _compiled_ok(problem: SafeControlProblem, controller: Any, compiled: CompiledSystem | None,
@@ -695,11 +748,8 @@ def verify(
     -------
     VerificationReport
     """
-    if not (isinstance(samples, int | np.integer) and samples >= 1):
-        raise ValueError(f"`samples` must be a positive integer, got {samples!r}")
-    if not (isinstance(chunk, int | np.integer) and chunk >= 1):
-        raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}")
-    _steps(dt, horizon)
+    check_size(samples, problem.supply.ndim, problem.u_lo.size, dt=dt, horizon=horizon,
+               chunk=chunk)
     ctrls: dict[str, Callable[[Array], Array]]
     if isinstance(controllers, Mapping):
         ctrls = dict(controllers)

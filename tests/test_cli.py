@@ -41,17 +41,17 @@ def test_run_writes_every_file_verifies_and_resumes(tmp_path, capsys):
     assert code == (0 if ver["controllers"]["u*"]["n_unsafe"] == 0 else 1)
 
 
-@pytest.mark.xfail(strict=True, reason="densafe/synthesis.py: a run stopped by max_iter "
-                   "checkpoints the sigma before its last ascent step, so --resume with a "
-                   "larger max_iter repeats an iteration (reported to the lead)")
 def test_resume_equals_an_uninterrupted_run(tmp_path):
+    # the checkpoint's fingerprint is the problem and the settings that change the
+    # iterates, so a larger max_iter resumes (it used to be refused: "problem differ")
     out, ref = tmp_path / "run", tmp_path / "ref"
-    main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC, "--set",
-          "synthesis.max_iter=2"])
-    main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC,
-          "--set", "synthesis.max_iter=4", "--resume"])
-    main(["run", "acc", "--out", str(ref), "--quiet", *SMALL_ACC,
-          "--set", "synthesis.max_iter=4"])
+    assert main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC, "--set",
+                 "synthesis.max_iter=2"]) == 1
+    assert main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC,
+                 "--set", "synthesis.max_iter=4", "--resume"]) == 1
+    assert main(["run", "acc", "--out", str(ref), "--quiet", *SMALL_ACC,
+                 "--set", "synthesis.max_iter=4"]) == 1
+    assert json.loads((out / "report.json").read_text())["iterations"] == 4
     with np.load(out / "result.npz") as a, np.load(ref / "result.npz") as b:
         for key in ("policy", "sigma", "density"):
             np.testing.assert_array_equal(a[key], b[key])

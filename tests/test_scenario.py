@@ -155,3 +155,27 @@ def test_user_file_relative_to_the_toml(tmp_path):
                'shape=[5]\n[supply]\nmean=[0.5]\ncov=[0.1]\nlo=[0.0]\nhi=[1.0]\n')
     with pytest.raises(ValueError, match="system.file"):
         load_scenario(p)
+
+
+def test_errors_name_the_scenario_keys():
+    with pytest.raises(ValueError, match=r"`synthesis\.seed`"):
+        load_scenario("acc", overrides=["synthesis.seed=-1"])
+    with pytest.raises(ValueError, match=r"`supply\.mean` must lie in \[supply\.lo"):
+        load_scenario("acc", overrides=["supply.mean=[25.0, 70.0]"])
+    with pytest.raises(ValueError, match=r"`verify\.dt` = 1e-12 s gives 4e\+13 steps"):
+        load_scenario("acc", overrides=["verify.dt=1e-12"])
+    with pytest.raises(ValueError, match=r"`verify\.samples`"):
+        load_scenario("acc", overrides=["verify.samples=1000000000"])
+    with pytest.raises(ValueError, match=r"`grid\.hi` must contain X0.*% of the supply"):
+        load_scenario("acc", overrides=["grid.hi=[21.0, 120.0]"])
+
+
+def test_scenario_json_with_its_run_id_loads(tmp_path):
+    sc = load_scenario("acc")
+    p = tmp_path / "scenario.json"
+    p.write_text(json.dumps({"run_id": "x"} | sc.to_dict()))
+    assert load_scenario(p).to_dict() == sc.to_dict()
+    q = tmp_path / "s.toml"
+    q.write_text('run_id = "x"\nbase = "acc"\n')  # only scenario.json may carry one
+    with pytest.raises(ValueError, match="run_id"):
+        load_scenario(q)

@@ -108,3 +108,36 @@ def test_on_grid_uses_the_periodic_node_set():
     out = ss.on_grid(g)
     assert out.sum() * g.cell_volume == pytest.approx(2.0)
     assert out[0, 10] == pytest.approx(out[-1, 10]) and out[0, 10] > 0
+
+
+def test_fraction_outside_the_grid_is_exact_and_warned():
+    import warnings
+
+    from scipy.stats import norm
+
+    from densafe.supply import SupplyOutsideGridWarning
+
+    g = Grid([-1.0, -1.0], [1.0, 1.0], (81, 81))
+    sup = TruncatedGaussian([0.9, 0.0], [0.01, 0.04], [0.7, -0.5], [1.3, 0.5])
+    # closed form: axis 0 keeps [0.7, 1.0] of [0.7, 1.3] under N(0.9, 0.1^2); axis 1 all
+    kept = (norm.cdf(1.0, 0.9, 0.1) - norm.cdf(0.7, 0.9, 0.1)) / (
+        norm.cdf(1.3, 0.9, 0.1) - norm.cdf(0.7, 0.9, 0.1))
+    assert sup.fraction_outside(g) == pytest.approx(1 - kept, rel=1e-12)
+    with pytest.warns(SupplyOutsideGridWarning, match=f"{100 * (1 - kept):.3g}%"):
+        phi = sup.on_grid(g)
+    # the nodal field holds exactly the mass that stayed inside
+    assert phi.sum() * g.cell_volume == pytest.approx(kept * sup.total, rel=1e-6)
+    # periodic axis 0: nothing is lost, no warning
+    gp = Grid([-1.0, -1.0], [1.0, 1.0], (80, 81), periodic=[True, False])
+    assert sup.fraction_outside(gp) == pytest.approx(0.0, abs=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SupplyOutsideGridWarning)
+        sup.on_grid(gp)
+    # a full covariance (Genz) agrees with the diagonal closed form when it is diagonal
+    full = Gaussian([0.9, 0.0], [[0.01, 1e-12], [1e-12, 0.04]])
+    assert full.fraction_outside(g) == pytest.approx(1 - norm.cdf(1.0, 0.9, 0.1), rel=1e-4)
+    samples = SampleSupply(np.array([[0.0, 0.5, 1.5, -2.0], [0.0, 0.0, 0.0, 0.0]]))
+    assert samples.fraction_outside(g) == 0.5
+    mix = Mixture([sup, samples], weights=[1.0, 1.0])
+    assert mix.fraction_outside(g) == pytest.approx(
+        (sup.total * (1 - kept) + 0.5) / (sup.total + 1.0), rel=1e-12)

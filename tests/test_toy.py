@@ -1,8 +1,26 @@
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from densafe.app import run_toy
-from densafe.systems.toy import KAPPA_TOY
+from densafe.systems.toy import A_TOY, KAPPA_TOY, toy_supply
+
+
+def _closed_form(grid):
+    x = grid.points().reshape(2, -1)
+    sup = toy_supply()
+    h = 0.05
+    ts = np.arange(0.0, 300.0 + h / 2, h)
+    w = np.full(ts.size, h / 3)
+    w[1:-1:2] *= 4
+    w[2:-1:2] *= 2
+    step = expm(-A_TOY * h)
+    rate = KAPPA_TOY + np.trace(A_TOY)
+    rho = np.zeros(x.shape[1])
+    for t, wt in zip(ts, w, strict=True):
+        rho += wt * np.exp(-rate * t) * sup.pdf(x)
+        x = step @ x
+    return rho.reshape(grid.shape)
 
 
 def test_toy_small(tmp_path):
@@ -18,9 +36,15 @@ def test_toy_small(tmp_path):
         assert res.total_mass == pytest.approx(expected, rel=0.01)
     l1, _ = r.differences[("kde", "characteristics")]
     assert l1 < 0.08
-    # the density peaks on the spiral just past the supply mean (-2, 2), near (-1.5, 2.4)
-    i, j = np.unravel_index(np.argmax(r.rho_ode), r.rho_ode.shape)
-    assert np.hypot(r.grid.axes[0][i] + 1.5, r.grid.axes[1][j] - 2.4) < 1.0
+    # against the closed form rho(x) = int_0^inf e^{-(kappa + tr A) t} phi(e^{-A t} x) dt
+    # (Simpson in t, step 0.05 s, to 300 s where e^{-0.05 t} < 1e-6): the same field to
+    # 0.5% in L1, and the same peak node; KDE's peak within two nodes of it
+    exact = _closed_form(r.grid)
+    assert np.abs(r.rho_ode - exact).sum() / exact.sum() < 5e-3
+    peak = np.unravel_index(np.argmax(exact), exact.shape)
+    assert np.unravel_index(np.argmax(r.rho_ode), exact.shape) == peak
+    kde_peak = np.unravel_index(np.argmax(r.rho_kde), exact.shape)
+    assert max(abs(int(a) - int(b)) for a, b in zip(kde_peak, peak, strict=True)) <= 2
     assert not list(tmp_path.glob("*.tmp"))
 
 

@@ -108,3 +108,26 @@ def test_compiled_engine_matches_vectorized():
     assert np.all(simulate(prob, u0, x0, **kw).cost == 0)  # u0 costs nothing (eq. 26)
     with pytest.raises(ValueError, match="compiled"):
         simulate(prob, lambda x: u0(x), x0, engine="compiled", **kw)
+
+
+def test_sizes_are_refused_before_any_work():
+    import time
+
+    from densafe.resources import MAX_STEPS
+    from densafe.verify import MAX_RUN_STEPS, check_size, verify_bytes
+
+    prob = _line_problem()
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="time steps"):
+        verify(prob, lambda x: 0 * x, samples=10, dt=1e-12, horizon=10.0)
+    with pytest.raises(ValueError, match="time steps"):
+        simulate(prob, lambda x: 0 * x, np.zeros((1, 1)), dt=0.01, horizon=1e9)
+    with pytest.raises(ValueError, match="steps in all"):
+        check_size(10**9, 1, 1, dt=0.01, horizon=100.0)
+    with pytest.raises(MemoryError, match="GB of memory"):
+        verify(prob, lambda x: 0 * x, samples=10**10 // 2, dt=1.0, horizon=1.0)
+    assert time.perf_counter() - t0 < 5.0
+    # the limits are the documented ones, exactly at the boundary
+    assert check_size(1, 1, 1, dt=1.0, horizon=float(MAX_STEPS)) == MAX_STEPS
+    assert check_size(MAX_RUN_STEPS // 1000, 1, 1, dt=0.01, horizon=10.0) == 1000
+    assert verify_bytes(10, 2, 1, 5) == 10 * (16 + 2 * (16 + 29)) + 5 * 8 * (24 + 6 + 8)
