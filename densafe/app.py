@@ -58,9 +58,32 @@ N_SAMPLE_RUNS = 12  # trajectories per controller in the figure
 
 
 # ---------------------------------------------------------------------- synthesis
+BACKENDS = ("serial", "petsc")
+
+
+def _mpi_rank(backend: str) -> int:
+    """This process's MPI rank under ``backend="petsc"`` (0 for the serial backend)."""
+    if backend == "serial":
+        return 0
+    from densafe.backends.petsc import import_petsc
+
+    _, mpi = import_petsc()
+    return int(mpi.COMM_WORLD.Get_rank())
+
+
 def _synthesize(sc: Scenario, problem: Any, out_dir: Path, resume: bool,
-                progress: bool) -> SynthesisResult:
-    """The one place that calls Algorithm 1 (the scenario's [synthesis] is its settings)."""
+                progress: bool, backend: str = "serial") -> SynthesisResult:
+    """The one place that calls Algorithm 1 (the scenario's [synthesis] is its settings).
+
+    ``backend="petsc"`` runs :func:`densafe.backends.petsc.synthesize_petsc` on the ranks
+    of ``mpiexec`` (no checkpoints there); rank 0 gets the gathered result.
+    """
+    if backend == "petsc":
+        from densafe.backends.petsc import synthesize_petsc
+
+        return synthesize_petsc(problem, sc.grid(), sc.synthesis,
+                                density_options=sc.density_options(), root=0,
+                                progress=progress and _mpi_rank(backend) == 0)
     return synthesize(problem, sc.grid(), sc.synthesis, density_options=sc.density_options(),
                       checkpoint_dir=out_dir, resume=resume, progress=progress)
 
@@ -347,7 +370,7 @@ def _check_sizes(sc: Scenario, samples: int) -> None:
 # ---------------------------------------------------------------------- run
 def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence[str] = (),
         resume: bool = False, progress: bool = True, figures: bool = True,
-        verify_samples: int | None = None) -> int:
+        verify_samples: int | None = None, backend: str = "serial") -> int:
     """``densafe run``: Algorithm 1 on a scenario, then verification, files and figures.
 
     Everything is validated before anything is written. The folder is locked for the
@@ -369,6 +392,10 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
         Continue from the checkpoint in ``out``.
     verify_samples : int, optional
         Runs of the verification (default: the scenario's ``verify.samples``).
+    backend : {"serial", "petsc"}
+        ``"petsc"``: Algorithm 1 on PETSc/MPI (run under ``mpiexec -n K``); rank 0 locks
+        the folder, verifies and writes the files, the other ranks return after the
+        synthesis with the same code for convergence.
 
     Returns
     -------
@@ -385,8 +412,16 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
         Ctrl-C or SIGTERM; the checkpoint is in ``out`` (exit code 130).
     """
     t0 = time.perf_counter()
+    if backend not in BACKENDS:
+        raise ValueError(f"`--backend` must be one of {BACKENDS}, got {backend!r}")
+    if backend == "petsc" and resume:
+        raise ValueError("`--resume` is not supported with `--backend petsc` (no checkpoints)")
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, overrides)
     out_dir = Path(out)
+    rank = _mpi_rank(backend)
+    if rank != 0:  # a worker rank: the synthesis only; rank 0 verifies and writes
+        res = _synthesize(sc, sc.problem(), out_dir, False, False, backend)
+        return 0 if res.converged else 1
     _check_out(out_dir)
     if resume and not (out_dir / f"{CHECKPOINT}.npz").exists():
         raise FileNotFoundError(f"--resume: no {CHECKPOINT}.npz in {out_dir}")
@@ -399,17 +434,20 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
     out_dir.mkdir(parents=True, exist_ok=True)
     with folder_lock(out_dir):
         remove_orphans(out_dir)
-        return _run_locked(sc, problem, grid, out_dir, resume, progress, figures, n_ver, t0)
+        return _run_locked(sc, problem, grid, out_dir, resume, progress, figures, n_ver, t0,
+                           backend)
 
 
 def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bool,
-                progress: bool, figures: bool, n_ver: int, t0: float) -> int:
+                progress: bool, figures: bool, n_ver: int, t0: float,
+                backend: str = "serial") -> int:
     print(f"densafe run {sc.name}: grid {grid.shape} ({grid.size} nodes"
           f"{', periodic ' + str(list(grid.periodic)) if grid.any_periodic else ''}), "
-          f"density = {sc.synthesis.density}, step = {sc.synthesis.step}, out = {out_dir}")
+          f"density = {sc.synthesis.density}, step = {sc.synthesis.step}, out = {out_dir}"
+          f"{', backend = ' + backend if backend != 'serial' else ''}")
     ck = out_dir / f"{CHECKPOINT}.npz"
     try:
-        res = _synthesize(sc, problem, out_dir, resume, progress)
+        res = _synthesize(sc, problem, out_dir, resume, progress, backend)
     except KeyboardInterrupt as err:
         where = (f"checkpoint in {ck}; continue with `densafe run ... --out {out_dir} "
                  "--resume`" if ck.exists() else "no checkpoint was written")

@@ -101,7 +101,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.seed is not None:
         sets.append(f"synthesis.seed={args.seed}")
     return run(args.scenario, out, overrides=sets, resume=args.resume,
-               progress=not args.quiet)
+               progress=not args.quiet, backend=args.backend)
 
 
 def _cmd_segway(args: argparse.Namespace) -> int:
@@ -161,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=_nonneg_int, default=None,
                    help="seed of the synthesis (sets synthesis.seed)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
+    r.add_argument("--backend", choices=["serial", "petsc"], default="serial",
+                   help="petsc: Algorithm 1 on PETSc/MPI, under `mpiexec -n K` "
+                        "(`make test-mpi` installs it)")
     r.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("segway", help="the Segway of Sec. V: `densafe run segway`")

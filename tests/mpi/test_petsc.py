@@ -209,3 +209,31 @@ def test_missing_petsc4py_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "petsc4py", None)
     with pytest.raises(ImportError, match=r"densafe\[mpi\].*make test-mpi"):
         bk.import_petsc()
+
+
+def test_cli_run_backend_petsc_writes_the_serial_result(tmp_path_factory):
+    """`densafe run SCENARIO --backend petsc` under mpiexec: rank 0 verifies and writes."""
+    from mpi4py import MPI
+
+    from densafe.app import run
+    from densafe.io import read_result_file
+    from densafe.scenario import load_scenario
+    from densafe.synthesis import synthesize
+
+    comm = MPI.COMM_WORLD
+    out = comm.bcast(str(tmp_path_factory.mktemp("run")) if comm.rank == 0 else None, root=0)
+    sets = ["grid.shape=[31,21]", "density.bandwidth=[0.3,0.3]", "density.n_trajectories=300",
+            "verify.samples=200"]
+    code = run("examples/planar.toml", out, overrides=sets, progress=False, figures=False,
+               backend="petsc")
+    assert code == 0
+    if comm.rank == 0:
+        sc = load_scenario("examples/planar.toml", sets)
+        serial = synthesize(sc.problem(), sc.grid(), sc.synthesis,
+                            density_options=sc.density_options(), progress=False)
+        _, _, grid, policy = read_result_file(out)
+        assert grid == sc.grid()
+        span = float(sc.problem().u_hi[0] - sc.problem().u_lo[0])
+        close = np.abs(policy - serial.policy) <= 1e-4 * span
+        assert close.mean() >= 0.995
+    comm.Barrier()
