@@ -36,7 +36,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/hjb.py
 	$(BIN)/python benchmarks/density.py
 	$(BIN)/python benchmarks/policy.py
-	$(BIN)/python benchmarks/segway.py
+	$(BIN)/python benchmarks/systems.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache

@@ -1,25 +1,37 @@
-"""Speed of the dual's two hot paths (issue 3 targets), with naive baselines.
+"""Speed of the dual's two hot paths (issue 3 and 10 targets), with naive baselines.
 
-    .venv/bin/python benchmarks/density.py [--repeats 3]
+    .venv/bin/python benchmarks/density.py [--repeats 3] [--big]
 
 1. rollout: 10^4 Segway trajectories x 2500 RK4 steps (t_s = 4 ms) under a grid policy
-   (21 x 21 x 21 x 16 table, multilinear). Target <= 5 s. Baseline: a Python loop over
-   trajectories (same RK4, same policy), timed on a few and scaled.
+   (21 x 21 x 21 x 16 table, multilinear). Target <= 5 s. Each engine of
+   :func:`densafe.density.rollout` in the same process (generic: numpy per step; buffered:
+   preallocated stages; compiled: the Segway's compiled right-hand side fused with the
+   policy interpolation in one kernel), wall and CPU seconds, and a check that all three
+   give the same states bit for bit. Baseline: a Python loop over trajectories (same RK4,
+   same policy), timed on a few and scaled.
 2. KDE: 10^7 weighted samples onto the 148176-node Segway grid, h = 1.5 spacings.
    Target <= 2 s. Baseline: loop-free numpy (per-axis weights, ``np.add.at`` over the
    support offsets), timed on 10^6 samples and scaled.
+
+``--big`` (issue 10, the dual at scale; minutes): KDE of 10^8 weighted samples onto a
+10^7-node 4-D grid (fed in chunks of 10^7 samples), a compiled rollout of 10^5 Segway
+trajectories x 2500 steps (only the final state recorded), and a streamed ``density_kde``
+of 10^5 trajectories x 250 steps on the 148176-node grid, each with its time and the peak
+RSS.
+The machine is shared: medians of ``--repeats`` for the small cases, one run for the big.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import time
 
 import numba
 import numpy as np
 
-from densafe.density import closed_loop, kde_on_grid, rollout
+from densafe.density import closed_loop, density_kde, kde_on_grid, kde_scatter, rollout
 from densafe.grid import Grid
 from densafe.policy import GridPolicy
 
@@ -60,19 +72,102 @@ def med(f, repeats):  # type: ignore[no-untyped-def]
     return statistics.median(ts)
 
 
+def med_cpu(f, repeats):  # type: ignore[no-untyped-def]
+    """Median wall and median CPU seconds (the CPU time shows what a shared machine hides)."""
+    ws, cs = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        f()
+        ws.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
+    return statistics.median(ws), statistics.median(cs)
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def segway_compiled():  # type: ignore[no-untyped-def]
+    from densafe.systems.segway import Params, compiled
+
+    return compiled(Params())
+
+
+def x0_segway(N, rng):  # type: ignore[no-untyped-def]
+    return np.stack([rng.uniform(-2, 1.5, N), rng.normal(0, 0.1, N),
+                     rng.normal(0, 0.01, N), rng.normal(0, 0.02, N)])
+
+
+def big() -> None:
+    """The dual at scale (issue 10): 10^8 samples onto 10^7 nodes, 10^5 trajectories."""
+    rng = np.random.default_rng(1)
+    G = Grid([-2.5, -1.5, -0.4, -2.0], [2.5, 2.5, 0.4, 2.0], (97, 56, 43, 43))
+    h = 1.5 * G.spacing
+    rho = np.zeros(G.shape)
+    S, chunk = 10**8, 10**7
+    rss0 = peak_rss_gb()
+    t = time.perf_counter()
+    c = time.process_time()
+    for _ in range(S // chunk):
+        s = G.lo[:, None] + (G.hi - G.lo)[:, None] * rng.random((4, chunk))
+        kde_scatter(G, s, np.full(chunk, 1.0 / S), h, out=rho)
+    t_kde, c_kde = time.perf_counter() - t, time.process_time() - c
+    print(f"{'KDE 1e8 samples -> ' + str(G.size) + ' nodes (chunks of 1e7)':58s} "
+          f"wall {t_kde:8.1f} s  cpu {c_kde:8.1f} s  peak RSS {peak_rss_gb():.2f} GB "
+          f"(before {rss0:.2f})  mass {rho.sum() * G.cell_volume:.6f}")
+    del rho
+    F, _ = segway_F()
+    pol = policy()
+    fc = closed_loop(F, pol, compiled=segway_compiled())
+    N, M, t_s = 10**5, 2500, 0.004
+    x0 = x0_segway(N, rng)
+    rollout(fc, x0[:, :4], t_s=t_s, n_steps=2)  # compile
+    t = time.perf_counter()
+    c = time.process_time()
+    r = rollout(fc, x0, t_s=t_s, n_steps=M, record_every=M)
+    print(f"{'rollout 1e5 traj x 2500 RK4 steps, ' + r.engine + ', final state only':58s} "
+          f"wall {time.perf_counter() - t:8.1f} s  cpu {time.process_time() - c:8.1f} s  "
+          f"peak RSS {peak_rss_gb():.2f} GB")
+    from densafe.systems.segway import paper_supply
+
+    Gs = Grid([-2.1, -0.6, -0.4, -1.5], [2.1, 2.0, 0.4, 1.5], (49, 14, 18, 12))
+    t = time.perf_counter()
+    c = time.process_time()
+    res = density_kde(Gs, F, pol, paper_supply(), 0.5, n_trajectories=N, t_s=t_s, rng=0,
+                      n_steps=250, compiled=segway_compiled())
+    label = f"density_kde 1e5 traj x {res.info['n_steps']} steps -> 148176 nodes, streamed"
+    print(f"{label:58s} "
+          f"wall {time.perf_counter() - t:8.1f} s  cpu {time.process_time() - c:8.1f} s  "
+          f"peak RSS {peak_rss_gb():.2f} GB  (sample {res.timings['sample']:.1f} s, "
+          f"kde {res.timings['kde']:.1f} s, {res.n_samples:.3g} samples, "
+          f"mass check {'passed' if res.mass_check and res.mass_check.passed else 'FAILED'})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--big", action="store_true", help="the issue-10 scale runs (minutes)")
     args = ap.parse_args()
+    if args.big:
+        big()
+        return
     F, src = segway_F()
     pol = policy()
-    f = closed_loop(F, pol)
+    f = closed_loop(F, pol, compiled=segway_compiled())
     rng = np.random.default_rng(0)
     N, M, t_s = 10_000, 2500, 0.004
-    x0 = np.stack([rng.uniform(-2, 1.5, N), rng.normal(0, 0.1, N),
-                   rng.normal(0, 0.01, N), rng.normal(0, 0.02, N)])
-    rollout(f, x0[:, :10], t_s=t_s, n_steps=3)  # compile
-    t_roll = med(lambda: rollout(f, x0, t_s=t_s, n_steps=M, record_every=10), args.repeats)
+    x0 = x0_segway(N, rng)
+    roll: dict[str, tuple[float, float]] = {}
+    finals = {}
+    for eng in ("generic", "buffered", "compiled"):
+        rollout(f, x0[:, :10], t_s=t_s, n_steps=3, engine=eng)  # compile
+        roll[eng] = med_cpu(lambda eng=eng: rollout(f, x0, t_s=t_s, n_steps=M,
+                                                     record_every=10, engine=eng),
+                            args.repeats if eng == "compiled" else 1)
+        finals[eng] = rollout(f, x0[:, :200], t_s=t_s, n_steps=M, record_every=M,
+                              engine=eng).final
+    same = all(np.array_equal(finals[e], finals["generic"]) for e in finals)
+    t_roll = roll["compiled"][0]
 
     def naive_one(x):  # type: ignore[no-untyped-def]
         for _ in range(M):
@@ -114,10 +209,15 @@ def main() -> None:
     t_naive_kde = med(lambda: naive_kde(s[:, :Sb], w[:Sb]), 1) * S / Sb
     print(f"numba threads: {numba.get_num_threads()}; Segway model: {src}; repeats {args.repeats}")
     print(f"{'case':58s} {'median s':>9s} {'target':>7s} {'naive s':>9s} {'speed-up':>8s}")
-    print(f"{'rollout 1e4 traj x 2500 RK4 steps, grid policy':58s} {t_roll:9.2f} {5.0:7.1f} "
-          f"{t_naive_roll:9.1f} {t_naive_roll / t_roll:8.1f}")
+    print(f"{'rollout 1e4 traj x 2500 RK4 steps, grid policy (compiled)':58s} {t_roll:9.2f} "
+          f"{5.0:7.1f} {t_naive_roll:9.1f} {t_naive_roll / t_roll:8.1f}")
     print(f"{'KDE 1e7 samples -> 148176 nodes, h = 1.5 dx':58s} {t_kde:9.2f} {2.0:7.1f} "
           f"{t_naive_kde:9.1f} {t_naive_kde / t_kde:8.1f}")
+    print("rollout engines (1e4 x 2500; generic and buffered one run each):")
+    for eng, (wall, cpu) in roll.items():
+        print(f"  {eng:9s} wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
+              f"(generic / this: {roll['generic'][0] / wall:5.2f}x wall)")
+    print(f"  engines agree bit for bit on 200 trajectories: {same}")
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ def _median_call(fn, arg, n: int, repeats: int = 5) -> float:  # type: ignore[no
 
 
 def main() -> None:
-    grid = load_scenario().grid()
+    grid = load_scenario("segway").grid()
     rng = np.random.default_rng(0)
     table = rng.uniform(-40, 40, grid.shape)
     pol = GridPolicy(grid, table)

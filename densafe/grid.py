@@ -251,7 +251,8 @@ class Grid:
         pts = np.ascontiguousarray(xa.reshape(self.ndim, -1))
         flat = np.ascontiguousarray(v.reshape(v.shape[0], -1))
         out = np.empty((v.shape[0], pts.shape[1]))
-        _interp_kernel(flat, pts, *self.kernel_constants(), out)
+        inf = np.full(self.ndim, np.inf)
+        interp_many(flat, pts, *self.kernel_constants(), out, -inf, inf, 0)
         res: NDArray[np.float64] = out.reshape((v.shape[0],) + batch)
         return res[0] if single else res
 
@@ -291,70 +292,83 @@ def _as_periodic(periodic: bool | Sequence[bool] | None, n: int) -> tuple[bool, 
 
 
 @numba.njit(cache=True)
-def interp_point(values, x, lo, dx, shape, strides, periodic, out, q):  # type: ignore[no-untyped-def]
-    """Multilinear interpolation of ``values`` (c, N) at one state ``x`` (n,) into ``out[:, q]``.
+def interp_many(values, pts, lo, dx, shape, strides, periodic, out, blo, bhi, mode):  # type: ignore[no-untyped-def]
+    """Multilinear interpolation of ``values`` (c, N) at the states ``pts`` (n, Q) into ``out``.
 
     The one interpolation kernel of the package (grid fields, runtime policies, simulation).
-    Bounded axes clamp to the box; periodic axes wrap; a NaN coordinate gives NaN.
+    Bounded axes clamp to the box; periodic axes wrap; a NaN coordinate gives NaN. A state
+    outside the bounds ``[blo, bhi]`` (per axis, ``-inf``/``inf`` where there are none) or
+    not finite is handled by ``mode``: 0 clamp (a non-finite state gives NaN), 1 NaN,
+    2 stop and return its index. Returns -1 when every state was interpolated. One fused
+    loop: no per-point call, no allocation.
     """
-    n = x.shape[0]
+    n = pts.shape[0]
     nc = values.shape[0]
     ncorner = 1 << n
     frac = np.empty(n)
     step = np.empty(n, np.int64)
     w = np.empty(ncorner)
     off = np.empty(ncorner, np.int64)
-    base = 0
-    for k in range(n):
-        t = (x[k] - lo[k]) / dx[k]
-        if np.isnan(t):
+    for q in range(pts.shape[1]):
+        bad = False
+        outside = False
+        for k in range(n):
+            v = pts[k, q]
+            if not np.isfinite(v):
+                bad = True
+            elif v < blo[k] or v > bhi[k]:
+                outside = True
+        if (bad or outside) and mode == 2:
+            return q
+        if bad or (outside and mode == 1):
             for c in range(nc):
                 out[c, q] = np.nan
-            return
-        nk = shape[k]
-        if periodic[k]:
-            if not np.isfinite(t):
-                for c in range(nc):
-                    out[c, q] = np.nan
-                return
-            t = t - nk * np.floor(t / nk)
-            if t >= nk:
-                t = 0.0
-            i = int(t)
-            if i > nk - 1:
-                i = nk - 1
-            frac[k] = t - i
-            # the neighbour above the last node is node 0, across the seam
-            step[k] = strides[k] if i < nk - 1 else -(nk - 1) * strides[k]
-        else:
-            top = nk - 1
-            t = min(max(t, 0.0), float(top))
-            i = min(int(t), top - 1)
-            frac[k] = t - i
-            step[k] = strides[k]
-        base += i * strides[k]
-    # corner weights and offsets by doubling: 2 + 4 + ... + 2^n products
-    w[0] = 1.0
-    off[0] = base
-    cnt = 1
-    for k in range(n):
-        fk = frac[k]
-        sk = step[k]
-        for j in range(cnt):
-            w[j + cnt] = w[j] * fk
-            off[j + cnt] = off[j] + sk
-            w[j] *= 1.0 - fk
-        cnt *= 2
-    for c in range(nc):
-        acc = 0.0
-        for j in range(ncorner):
-            acc += w[j] * values[c, off[j]]
-        out[c, q] = acc
+            continue
+        base = 0
+        for k in range(n):
+            t = (pts[k, q] - lo[k]) / dx[k]
+            nk = shape[k]
+            if periodic[k]:
+                t = t - nk * np.floor(t / nk)
+                if t >= nk:
+                    t = 0.0
+                i = int(t)
+                if i > nk - 1:
+                    i = nk - 1
+                frac[k] = t - i
+                # the neighbour above the last node is node 0, across the seam
+                step[k] = strides[k] if i < nk - 1 else -(nk - 1) * strides[k]
+            else:
+                top = nk - 1
+                t = min(max(t, 0.0), float(top))
+                i = min(int(t), top - 1)
+                frac[k] = t - i
+                step[k] = strides[k]
+            base += i * strides[k]
+        # corner weights and offsets by doubling: 2 + 4 + ... + 2^n products
+        w[0] = 1.0
+        off[0] = base
+        cnt = 1
+        for k in range(n):
+            fk = frac[k]
+            sk = step[k]
+            for j in range(cnt):
+                w[j + cnt] = w[j] * fk
+                off[j + cnt] = off[j] + sk
+                w[j] *= 1.0 - fk
+            cnt *= 2
+        for c in range(nc):
+            acc = 0.0
+            for j in range(ncorner):
+                acc += w[j] * values[c, off[j]]
+            out[c, q] = acc
+    return -1
 
 
 @numba.njit(cache=True)
-def _interp_kernel(values, pts, lo, dx, shape, strides, periodic, out):  # type: ignore[no-untyped-def]
-    # serial on purpose: the batches here are small to medium, and a threaded kernel that
-    # waits for busy cores costs far more than it saves on a shared two-core machine
-    for q in range(pts.shape[1]):
-        interp_point(values, pts[:, q], lo, dx, shape, strides, periodic, out, q)
+def interp_point(values, x, lo, dx, shape, strides, periodic, out, q):  # type: ignore[no-untyped-def]
+    """:func:`interp_many` at one state ``x`` (n,), clamped, into ``out[:, q]``."""
+    n = x.shape[0]
+    pts = x.reshape(n, 1)
+    inf = np.full(n, np.inf)
+    interp_many(values, pts, lo, dx, shape, strides, periodic, out[:, q:q + 1], -inf, inf, 0)

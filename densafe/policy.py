@@ -9,7 +9,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from densafe.grid import Grid, interp_point
+from densafe.grid import Grid, interp_many
 from densafe.io import read_result_file
 
 __all__ = ["GridPolicy", "load_policy", "OUTSIDE_MODES"]
@@ -101,11 +101,11 @@ class GridPolicy:
         blo, bhi = self._bounds
         mode = OUTSIDE_MODES.index(self.outside)
         if xa.shape == (self.grid.ndim,):
-            # one state: a dedicated compiled path, a few microseconds per call
+            # one state: the same kernel on a (n, 1) view, a few microseconds per call
             out = np.empty((self._flat.shape[0], 1))
-            bad = _eval_one(self._flat, xa, lo, dx, shape, strides, per, blo, bhi, mode, out)
-            if bad >= 0:
-                self._raise(xa, bad)
+            if interp_many(self._flat, xa.reshape(-1, 1), lo, dx, shape, strides, per, out,
+                           blo, bhi, mode) >= 0:
+                self._raise(xa, _outside_axis(xa, blo, bhi))
             return out[:, 0]
         if xa.ndim == 0 or xa.shape[0] != self.grid.ndim:
             raise ValueError(
@@ -115,7 +115,7 @@ class GridPolicy:
         batch = xa.shape[1:]
         pts = np.ascontiguousarray(xa.reshape(self.grid.ndim, -1))
         out = np.empty((self._flat.shape[0], pts.shape[1]))
-        bad_q = _eval_many(self._flat, pts, lo, dx, shape, strides, per, blo, bhi, mode, out)
+        bad_q = interp_many(self._flat, pts, lo, dx, shape, strides, per, out, blo, bhi, mode)
         if bad_q >= 0:
             self._raise(pts[:, bad_q], -1)
         return out.reshape((self._flat.shape[0],) + batch)
@@ -136,49 +136,11 @@ class GridPolicy:
 
 @numba.njit(cache=True)
 def _outside_axis(x, blo, bhi):  # type: ignore[no-untyped-def]
-    """-1 when ``x`` is finite and inside the bounds, else the first offending axis."""
+    """The first axis on which ``x`` is non-finite or outside the bounds (-1: none)."""
     for k in range(x.shape[0]):
         v = x[k]
         if not np.isfinite(v) or v < blo[k] or v > bhi[k]:
             return k
-    return -1
-
-
-@numba.njit(cache=True)
-def _eval_one(flat, x, lo, dx, shape, strides, per, blo, bhi, mode, out):  # type: ignore[no-untyped-def]
-    k = _outside_axis(x, blo, bhi)
-    if k >= 0:
-        finite = True
-        for j in range(x.shape[0]):
-            if not np.isfinite(x[j]):
-                finite = False
-        if mode == 2:
-            return k
-        if mode == 1 or not finite:
-            for c in range(flat.shape[0]):
-                out[c, 0] = np.nan
-            return -1
-    interp_point(flat, x, lo, dx, shape, strides, per, out, 0)
-    return -1
-
-
-@numba.njit(cache=True)
-def _eval_many(flat, pts, lo, dx, shape, strides, per, blo, bhi, mode, out):  # type: ignore[no-untyped-def]
-    for q in range(pts.shape[1]):
-        x = pts[:, q]
-        k = _outside_axis(x, blo, bhi)
-        if k >= 0:
-            finite = True
-            for j in range(x.shape[0]):
-                if not np.isfinite(x[j]):
-                    finite = False
-            if mode == 2:
-                return q
-            if mode == 1 or not finite:
-                for c in range(flat.shape[0]):
-                    out[c, q] = np.nan
-                continue
-        interp_point(flat, x, lo, dx, shape, strides, per, out, q)
     return -1
 
 
