@@ -144,3 +144,46 @@ def test_scale_free_step_is_unit_invariant():
     fb = [h["danger_fraction"] for h in other.history]
     np.testing.assert_allclose(fb, fa, rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(other.sigma, 1000.0 * base.sigma, rtol=1e-6, atol=1e-9)
+
+
+def test_dubins_value_and_policy_continuous_across_the_heading_seam():
+    """With periodic heading, V and u* cross h = +-pi like any other pair of neighbours."""
+    problem, grid = dubins_problem(shape=(41, 31, 32))
+    # a penalty on the obstacle makes V depend on the heading (with sigma = 0, u* = u0, V = 0)
+    sol = solve_hjb(grid, dynamics=problem.dynamics, cost=problem.cost, kappa=problem.kappa,
+                    u_lo=problem.u_lo, u_hi=problem.u_hi, sigma=100.0,
+                    danger=problem.danger_mask(grid))
+    assert sol.converged and np.ptp(sol.value) > 1.0
+    V, u = sol.value, sol.policy[0]
+    # mean |V(h_{j+1}) - V(h_j)| over the plane, for every neighbouring pair of headings
+    pair = np.abs(np.diff(V, axis=2)).mean(axis=(0, 1))
+    seam_v = np.abs(V[..., 0] - V[..., -1]).mean()  # the pair across h = +-pi
+    assert seam_v <= 1.01 * pair.max()
+    half = 0.5 * float(problem.u_hi[0] - problem.u_lo[0])  # a jump of half the input range
+    pair_u = (np.abs(np.diff(u, axis=2)) > half).mean(axis=(0, 1))
+    seam_u = (np.abs(u[..., 0] - u[..., -1]) > half).mean()
+    assert seam_u <= 1.01 * pair_u.max()
+    # the same car on a bounded heading axis [-pi, pi] breaks at the seam
+    bounded = Grid(grid.lo, grid.hi, (41, 31, 33))
+    sb = solve_hjb(bounded, dynamics=problem.dynamics, cost=problem.cost, kappa=problem.kappa,
+                   u_lo=problem.u_lo, u_hi=problem.u_hi, sigma=100.0,
+                   danger=problem.danger_mask(bounded))
+    jump = np.abs(sb.value[..., 0] - sb.value[..., -1]).mean()  # both ends are h = +-pi
+    assert jump > 2 * pair.max()
+
+
+@pytest.mark.slow
+def test_segway_converges_with_defaults():
+    """The shipped Segway scenario carries no hand-tuned alpha or eps any more."""
+    from densafe.scenario import load_scenario
+
+    sc = load_scenario("segway")
+    st = sc.synthesis
+    assert (st.step, st.tol, st.eps, st.alpha) == ("auto", 1e-3, None, 1.0)
+    problem, grid = sc.problem(), sc.grid()
+    res = synthesize(problem, grid, st, density_options=sc.density_options(), progress=False)
+    assert res.converged, res.message
+    assert res.history[0]["danger_fraction"] > 10 * st.tol
+    nominal = sc.nominal()
+    assert _simulate(problem, lambda x: nominal(x), grid, dt=1e-3, T=10.0) > 0.5
+    assert _simulate(problem, res.controller(), grid, dt=1e-3, T=10.0) == 0.0
