@@ -99,23 +99,13 @@ def x0_segway(N, rng):  # type: ignore[no-untyped-def]
 
 
 def big() -> None:
-    """The dual at scale (issue 10): 10^8 samples onto 10^7 nodes, 10^5 trajectories."""
+    """The dual at scale (issue 10): 10^5 trajectories, 10^8 samples onto 10^7 nodes.
+
+    Run from the smallest to the largest footprint, so that each peak RSS (a maximum over
+    the process so far) belongs to its own case.
+    """
     rng = np.random.default_rng(1)
-    G = Grid([-2.5, -1.5, -0.4, -2.0], [2.5, 2.5, 0.4, 2.0], (97, 56, 43, 43))
-    h = 1.5 * G.spacing
-    rho = np.zeros(G.shape)
-    S, chunk = 10**8, 10**7
-    rss0 = peak_rss_gb()
-    t = time.perf_counter()
-    c = time.process_time()
-    for _ in range(S // chunk):
-        s = G.lo[:, None] + (G.hi - G.lo)[:, None] * rng.random((4, chunk))
-        kde_scatter(G, s, np.full(chunk, 1.0 / S), h, out=rho)
-    t_kde, c_kde = time.perf_counter() - t, time.process_time() - c
-    print(f"{'KDE 1e8 samples -> ' + str(G.size) + ' nodes (chunks of 1e7)':58s} "
-          f"wall {t_kde:8.1f} s  cpu {c_kde:8.1f} s  peak RSS {peak_rss_gb():.2f} GB "
-          f"(before {rss0:.2f})  mass {rho.sum() * G.cell_volume:.6f}")
-    del rho
+    print(f"peak RSS at start {peak_rss_gb():.2f} GB")
     F, _ = segway_F()
     pol = policy()
     fc = closed_loop(F, pol, compiled=segway_compiled())
@@ -141,6 +131,19 @@ def big() -> None:
           f"peak RSS {peak_rss_gb():.2f} GB  (sample {res.timings['sample']:.1f} s, "
           f"kde {res.timings['kde']:.1f} s, {res.n_samples:.3g} samples, "
           f"mass check {'passed' if res.mass_check and res.mass_check.passed else 'FAILED'})")
+    G = Grid([-2.5, -1.5, -0.4, -2.0], [2.5, 2.5, 0.4, 2.0], (97, 56, 43, 43))
+    h = 1.5 * G.spacing
+    rho = np.zeros(G.shape)
+    S, chunk = 10**8, 10**7
+    t = time.perf_counter()
+    c = time.process_time()
+    for _ in range(S // chunk):
+        s = G.lo[:, None] + (G.hi - G.lo)[:, None] * rng.random((4, chunk))
+        kde_scatter(G, s, np.full(chunk, 1.0 / S), h, out=rho)
+    t_kde, c_kde = time.perf_counter() - t, time.process_time() - c
+    print(f"{'KDE 1e8 uniform samples -> ' + str(G.size) + ' nodes (chunks of 1e7)':58s} "
+          f"wall {t_kde:8.1f} s  cpu {c_kde:8.1f} s  peak RSS {peak_rss_gb():.2f} GB  "
+          f"mass {rho.sum() * G.cell_volume:.6f}")
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 and the discrete adjoint of the HJB operator)."""
 
 from densafe.density.kde import (
+    bandwidth_from_moments,
     default_bandwidth,
     epanechnikov,
     kde_at,
@@ -9,7 +10,15 @@ from densafe.density.kde import (
     kde_scatter,
 )
 from densafe.density.result import DensityError, DensityResult, MassCheck
-from densafe.density.rollout import Rollout, RolloutError, closed_loop, horizon_steps, rollout
+from densafe.density.rollout import (
+    ENGINES,
+    ClosedLoop,
+    Rollout,
+    RolloutError,
+    closed_loop,
+    horizon_steps,
+    rollout,
+)
 from densafe.density.stationary import (
     METHODS,
     check_sampling_interval,
@@ -21,12 +30,15 @@ from densafe.density.stationary import (
 )
 
 __all__ = [
+    "ClosedLoop",
     "DensityError",
+    "ENGINES",
     "DensityResult",
     "MassCheck",
     "METHODS",
     "Rollout",
     "RolloutError",
+    "bandwidth_from_moments",
     "check_sampling_interval",
     "closed_loop",
     "default_bandwidth",

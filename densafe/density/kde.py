@@ -41,6 +41,7 @@ __all__ = [
     "kde_scatter",
     "kde_at",
     "default_bandwidth",
+    "bandwidth_from_moments",
     "check_bandwidth",
 ]
 
@@ -149,14 +150,22 @@ def default_bandwidth(grid: Grid, samples: ArrayLike, weights: ArrayLike | None 
     ndarray, shape (n,)
     """
     s, w = _check_samples(samples, weights, grid.ndim)
-    floor = MIN_SPACINGS * grid.spacing
     if s.shape[1] < 2 or not np.abs(w).sum() > 0:
-        return np.asarray(floor, dtype=float)
+        return bandwidth_from_moments(grid, np.zeros(grid.ndim), 0.0)
     wn = np.abs(w) / np.abs(w).sum()
     mean = s @ wn
     sd = np.sqrt(np.maximum(((s - mean[:, None]) ** 2) @ wn, 0.0))
     n_eff = 1.0 / np.sum(wn**2)
-    sparse = sd * (MIN_EFFECTIVE / n_eff) ** (1.0 / grid.ndim)
+    return bandwidth_from_moments(grid, sd, float(n_eff))
+
+
+def bandwidth_from_moments(grid: Grid, sd: ArrayLike, n_eff: float) -> Array:
+    """The rule of :func:`default_bandwidth` from the weighted spread ``sd`` (n,) and the
+    effective sample size ``n_eff`` (the floor alone when ``n_eff`` is not positive)."""
+    floor = MIN_SPACINGS * grid.spacing
+    if not n_eff > 0:
+        return np.asarray(floor, dtype=float)
+    sparse = np.asarray(sd, dtype=float) * (MIN_EFFECTIVE / n_eff) ** (1.0 / grid.ndim)
     h = np.maximum(floor, sparse)
     cap = np.maximum(0.45 * grid.period, grid.spacing)  # inf on bounded axes
     return np.asarray(np.minimum(h, cap), dtype=float)
@@ -317,8 +326,51 @@ def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, o
             continue
         frac = 1.0
         for k in range(n):
-            c, fk = _axis_weights(samples[k, s], lo[k], dx[k], h[k], shape[k], periodic[k],
-                                  normalize, wbuf[k], ibuf[k])
+            # _axis_weights written out on the rows of the 2-D buffers: a call per axis and
+            # sample (with its row views) costs more than the arithmetic
+            xk = samples[k, s]
+            lok = lo[k]
+            dxk = dx[k]
+            hk = h[k]
+            nk = shape[k]
+            per = periodic[k]
+            if per:
+                Lp = nk * dxk
+                y = xk - lok
+                y = y - Lp * np.floor(y / Lp)
+                if y >= Lp:
+                    y = 0.0
+                xk = lok + y
+            a = int(np.ceil((xk - hk - lok) / dxk))
+            b = int(np.floor((xk + hk - lok) / dxk))
+            c = 0
+            fk = 0.0
+            if per or not (b < 0 or a > nk - 1):
+                norm = 0.75 / hk  # eq. (23): 3 / (4 h_k)
+                z = 0.0
+                inside = 0.0
+                for i in range(a, b + 1):
+                    d = (lok + i * dxk - xk) / hk
+                    v = 1.0 - d * d
+                    kv = norm * v if v > 0.0 else 0.0
+                    z += kv
+                    if per:
+                        ii = i % nk
+                    elif 0 <= i < nk:
+                        ii = i
+                    else:
+                        continue
+                    wbuf[k, c] = kv
+                    ibuf[k, c] = ii
+                    inside += kv
+                    c += 1
+                if normalize and z > 0.0:
+                    scale = 1.0 / (z * dxk)
+                    for j in range(c):
+                        wbuf[k, j] *= scale
+                    fk = inside * scale * dxk
+                else:
+                    fk = inside * dxk
             cnt[k] = c
             frac *= fk
             if c == 0:

@@ -1,7 +1,24 @@
 """Batch rollouts: many closed-loop trajectories simulated together (the KDE's simulator).
 
-All ``N`` trajectories advance in one vectorized state array of shape ``(n, N)``; there is
-no Python loop over trajectories, only over time steps.
+All ``N`` trajectories advance in one state array of shape ``(n, N)``; there is no Python
+loop over trajectories. Three engines (``engine=`` of :func:`rollout`):
+
+``"compiled"``
+    The closed loop ``F(x, u(x))`` of a :class:`ClosedLoop` whose policy is a
+    :class:`~densafe.policy.GridPolicy` and whose dynamics come with a compiled right-hand
+    side (``closed_loop(F, policy, compiled=system.compiled(params))``): RK4 (or Euler),
+    the policy's multilinear interpolation, the periodic wrap and the finiteness test run
+    in one serial numba kernel, trajectory by trajectory over a block of steps, so the few
+    table cells a trajectory visits stay in cache.
+``"buffered"``
+    A :class:`ClosedLoop` with a grid policy and plain numpy dynamics: the policy in one
+    compiled pass per stage, ``F`` vectorized, the RK4 stages in preallocated buffers.
+``"generic"``
+    Any vectorized ``f(x)`` or black-box ``step``: numpy over the batch, one Python
+    iteration per step.
+
+``"auto"`` (default) takes the first that applies. All three test the danger set at every
+substep and raise :class:`RolloutError` on the first non-finite state.
 """
 
 from __future__ import annotations
@@ -9,14 +26,23 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Rollout", "RolloutError", "rollout", "closed_loop", "horizon_steps"]
+from densafe.grid import Grid
+from densafe.policy import OUTSIDE_MODES, GridPolicy
+from densafe.resources import check_memory, check_steps
+
+__all__ = [
+    "ClosedLoop", "ENGINES", "Rollout", "RolloutError", "rollout", "closed_loop",
+    "horizon_steps",
+]
 
 Array = NDArray[np.float64]
-ClosedLoop = Callable[[Array], Array]
+ClosedLoopFn = Callable[[Array], Array]
 StepFunction = Callable[[Array, float], Array]
 StateMap = Callable[[Array], Array]
 DangerTest = Callable[[Array], NDArray[np.bool_]]
@@ -64,6 +90,8 @@ class Rollout:
         :func:`rollout` got no ``danger`` test.
     first_danger_time : ndarray, shape (N,), or None
         Time of the first simulated state in the danger set, ``inf`` where never.
+    engine : str
+        The engine that ran (``"compiled"``, ``"buffered"`` or ``"generic"``).
     """
 
     times: Array
@@ -72,6 +100,7 @@ class Rollout:
     record_every: int = 1
     entered_danger: NDArray[np.bool_] | None = None
     first_danger_time: Array | None = None
+    engine: str = "generic"
 
     @property
     def n_danger(self) -> int | None:
@@ -102,29 +131,94 @@ def horizon_steps(kappa: float, t_s: float, tol: float = 1e-3) -> int:
     return M
 
 
+#: The engines of :func:`rollout` (module docstring).
+ENGINES = ("auto", "compiled", "buffered", "generic")
+#: Bytes of the block of states an engine hands back per call (bounds memory, whatever
+#: the horizon), and its most sampling intervals.
+BLOCK_BYTES = 1 << 25
+BLOCK_STEPS = 64
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoop:
+    """The closed loop ``f(x) = F(x, policy(x))``, state-first ``(n, N) -> (n, N)``.
+
+    Made by :func:`closed_loop`. Callable like any ``f(x)``; :func:`rollout` reads its parts
+    to run a fused engine when ``policy`` is a :class:`~densafe.policy.GridPolicy`.
+
+    Attributes
+    ----------
+    dynamics : callable
+        ``F(x, u)``.
+    policy : callable
+        ``u(x)``, state-first, returning ``(m, *b)`` (or ``b`` for a single input).
+    compiled : (rhs, p) or None
+        A compiled right-hand side ``rhs(x (n,), u (m,), p, out (n,))`` (``@numba.njit``)
+        equal to ``F``, and its parameter array ``p``.
+    """
+
+    dynamics: Callable[[Array, Array], Array]
+    policy: Callable[[Array], Array]
+    compiled: tuple[Any, Array] | None = None
+
+    def __call__(self, x: Array) -> Array:
+        u = np.asarray(self.policy(x), dtype=float)
+        if u.ndim == x.ndim - 1:
+            u = u[None]
+        return np.asarray(self.dynamics(x, u), dtype=float)
+
+
+def _compiled_parts(compiled: Any) -> tuple[Any, Array]:
+    if isinstance(compiled, tuple) and len(compiled) == 2:
+        rhs, p = compiled
+    elif hasattr(compiled, "rhs") and hasattr(compiled, "p"):
+        rhs, p = compiled.rhs, compiled.p
+    else:
+        raise TypeError(
+            "`compiled` must be a (rhs, p) pair or an object with `rhs` and `p` "
+            f"(densafe.verify.CompiledSystem), got {type(compiled).__name__}"
+        )
+    if not hasattr(rhs, "py_func"):
+        raise TypeError("`compiled` rhs must be a @numba.njit function rhs(x, u, p, out)")
+    pa = np.ascontiguousarray(np.asarray(p, dtype=float))
+    if pa.ndim != 1:
+        raise ValueError(f"`compiled` p must be a 1-D parameter array, got shape {pa.shape}")
+    return rhs, pa
+
+
 def closed_loop(
-    dynamics: Callable[[Array, Array], Array], policy: Callable[[Array], Array]
+    dynamics: Callable[[Array, Array], Array],
+    policy: Callable[[Array], Array],
+    *,
+    compiled: Any = None,
 ) -> ClosedLoop:
     """The closed loop ``f(x) = F(x, policy(x))``, state-first ``(n, N) -> (n, N)``.
 
-    ``policy`` is any callable state-first feedback (e.g. a :class:`~densafe.GridPolicy`)
-    returning ``(m, *b)``; a policy returning shape ``b`` is read as a single input.
+    Parameters
+    ----------
+    dynamics : callable
+        ``F(x, u)``, state-first.
+    policy : callable
+        Any state-first feedback (e.g. a :class:`~densafe.GridPolicy`) returning
+        ``(m, *b)``; a policy returning shape ``b`` is read as a single input.
+    compiled : CompiledSystem or (rhs, p), optional
+        The same ``F`` as a ``@numba.njit`` function ``rhs(x, u, p, out)`` (a system
+        module's ``compiled(params)`` gives one, e.g. the Segway's). With a grid policy it
+        lets :func:`rollout` run the whole step in one compiled kernel.
+
+    Returns
+    -------
+    ClosedLoop
     """
     if not callable(dynamics):
         raise TypeError("`dynamics` must be callable F(x, u)")
     if not callable(policy):
         raise TypeError("`policy` must be callable u(x)")
-
-    def f(x: Array) -> Array:
-        u = np.asarray(policy(x), dtype=float)
-        if u.ndim == x.ndim - 1:
-            u = u[None]
-        return np.asarray(dynamics(x, u), dtype=float)
-
-    return f
+    parts = None if compiled is None else _compiled_parts(compiled)
+    return ClosedLoop(dynamics, policy, parts)
 
 
-def _rk4(f: ClosedLoop, x: Array, h: float) -> Array:
+def _rk4(f: ClosedLoopFn, x: Array, h: float) -> Array:
     k1 = f(x)
     k2 = f(x + (0.5 * h) * k1)
     k3 = f(x + (0.5 * h) * k2)
@@ -132,15 +226,413 @@ def _rk4(f: ClosedLoop, x: Array, h: float) -> Array:
     return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
 
 
-def _euler(f: ClosedLoop, x: Array, h: float) -> Array:
+def _euler(f: ClosedLoopFn, x: Array, h: float) -> Array:
     return x + h * f(x)
 
 
 _METHODS = {"rk4": _rk4, "euler": _euler}
 
 
+# ------------------------------------------------------------------ compiled engine
+def _make_fused(ndim: int, euler_method: bool) -> Any:
+    """The fused kernel with the state dimension a compile-time constant
+    and the number of stages compile-time constants (its small loops then unroll)."""
+    NDIM = ndim
+    NCORNER = 1 << ndim
+    NSTAGE = 1 if euler_method else 4
+
+    @numba.njit(error_model="numpy")
+    def kernel(rhs, p, X, s0, nsub, substeps, h, euler, table, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
+               per, blo, bhi, mode, wrap_on, wlo, wL, wper, every, out, bad, info, bad_state):
+        """Advance every column of ``X`` (n, N) by ``nsub`` substeps of RK4/Euler, in place.
+
+        The policy is the grid table ``table`` (m, nodes), interpolated multilinearly with
+        the arithmetic of :func:`densafe.grid.interp_many` (periodic axes wrap, bounded ones
+        clamp; the same roundings, so the engines agree bit for bit), with its out-of-box
+        modes (0 clamp, 1 nan, 2 raise: ``info = (trajectory, substep)`` and ``bad_state``
+        the offending stage state). It is written out here, not called, because a call per
+        stage (4 scratch allocations and the argument reference counts) costs about as much
+        as the rest of the step.
+        ``s0`` is the global substep count at entry (a multiple of ``every``). The state after
+        global substep ``g`` is written to ``out[:, i, (g - s0) // every - 1]`` when
+        ``g % every == 0``; at every sampling-interval end (``g % substeps == 0``) a non-finite
+        state stops the trajectory and sets ``bad[i] = g``.
+        """
+        n = NDIM
+        N = X.shape[1]
+        m = table.shape[0]
+        ncorner = NCORNER
+        x = np.empty(n)
+        xs = np.empty(n)
+        k1 = np.empty(n)
+        k2 = np.empty(n)
+        k3 = np.empty(n)
+        k4 = np.empty(n)
+        u = np.empty(m)
+        frac = np.empty(n)
+        stp = np.empty(n, np.int64)
+        w = np.empty(ncorner)
+        off = np.empty(ncorner, np.int64)
+        hh = 0.5 * h
+        h6 = h / 6.0
+        nstage = NSTAGE
+        for i in range(N):
+            for a in range(n):
+                x[a] = X[a, i]
+            for s in range(1, nsub + 1):
+                for st in range(nstage):
+                    if st == 0:
+                        for a in range(n):
+                            xs[a] = x[a]
+                    elif st == 1:
+                        for a in range(n):
+                            xs[a] = x[a] + hh * k1[a]
+                    elif st == 2:
+                        for a in range(n):
+                            xs[a] = x[a] + hh * k2[a]
+                    else:
+                        for a in range(n):
+                            xs[a] = x[a] + h * k3[a]
+                    # u(xs): GridPolicy's modes, then interp_many's arithmetic
+                    finite = True
+                    outside = False
+                    for a in range(n):
+                        v = xs[a]
+                        if not math.isfinite(v):
+                            finite = False
+                            outside = True
+                        elif v < blo[a] or v > bhi[a]:
+                            outside = True
+                    if outside and mode == 2:
+                        info[0] = i
+                        info[1] = s0 + s
+                        for a in range(n):
+                            bad_state[a] = xs[a]
+                        return
+                    if (outside and mode == 1) or not finite:
+                        for c in range(m):
+                            u[c] = np.nan
+                    else:
+                        base = 0
+                        for k in range(n):
+                            t = (xs[k] - lo[k]) / dx[k]
+                            nk = shape[k]
+                            if per[k]:
+                                t = t - nk * np.floor(t / nk)
+                                if t >= nk:
+                                    t = 0.0
+                                ii = int(t)
+                                if ii > nk - 1:
+                                    ii = nk - 1
+                                frac[k] = t - ii
+                                stp[k] = strides[k] if ii < nk - 1 else -(nk - 1) * strides[k]
+                            else:
+                                top = nk - 1
+                                t = min(max(t, 0.0), float(top))
+                                ii = min(int(t), top - 1)
+                                frac[k] = t - ii
+                                stp[k] = strides[k]
+                            base += ii * strides[k]
+                        w[0] = 1.0
+                        off[0] = base
+                        cnt = 1
+                        for k in range(n):
+                            fk = frac[k]
+                            sk = stp[k]
+                            for j in range(cnt):
+                                w[j + cnt] = w[j] * fk
+                                off[j + cnt] = off[j] + sk
+                                w[j] *= 1.0 - fk
+                            cnt *= 2
+                        for c in range(m):
+                            acc = 0.0
+                            for j in range(ncorner):
+                                acc += w[j] * table[c, off[j]]
+                            u[c] = acc
+                    if st == 0:
+                        rhs(xs, u, p, k1)
+                    elif st == 1:
+                        rhs(xs, u, p, k2)
+                    elif st == 2:
+                        rhs(xs, u, p, k3)
+                    else:
+                        rhs(xs, u, p, k4)
+                if NSTAGE == 1:
+                    for a in range(n):
+                        x[a] = x[a] + h * k1[a]
+                else:
+                    for a in range(n):
+                        x[a] = x[a] + h6 * (k1[a] + 2.0 * (k2[a] + k3[a]) + k4[a])
+                if wrap_on:
+                    for a in range(n):
+                        if wper[a]:
+                            y = (x[a] - wlo[a]) % wL[a]
+                            x[a] = wlo[a] + (0.0 if y >= wL[a] else y)
+                g = s0 + s
+                if g % substeps == 0:
+                    ok = True
+                    for a in range(n):
+                        if not math.isfinite(x[a]):
+                            ok = False
+                    if not ok:
+                        bad[i] = g
+                        break
+                if g % every == 0:
+                    r = s // every - 1
+                    for a in range(n):
+                        out[a, i, r] = x[a]  # (n, N, K): a trajectory's run is contiguous
+            for a in range(n):
+                X[a, i] = x[a]
+
+    return kernel
+
+
+_KERNELS: dict[tuple[int, bool], Any] = {}
+
+
+def _fused(*args: Any) -> None:
+    """Run the fused kernel for the state dimension of ``args[2]`` (compiled once per n)."""
+    key = (int(args[2].shape[0]), bool(args[7]))
+    if key not in _KERNELS:
+        _KERNELS[key] = _make_fused(*key)
+    _KERNELS[key](*args)
+
+
+def _grid_wrap(wrap: Any) -> Grid | None:
+    """The grid whose :meth:`Grid.wrap` ``wrap`` is (a bound method), else None."""
+    owner = getattr(wrap, "__self__", None)
+    if isinstance(owner, Grid) and getattr(wrap, "__func__", None) is Grid.wrap:
+        return owner
+    return None
+
+
+class _Stepper:
+    """Advances a batch of trajectories block by block: the engine behind :func:`rollout`.
+
+    :meth:`advance` returns the states at the next ``k`` sampling-interval ends, shape
+    ``(k, n, N)``, in a buffer reused by the next call; danger and finiteness are handled
+    here, so a consumer (the recorder of :func:`rollout`, the streamed KDE) sees only
+    states.
+    """
+
+    def __init__(
+        self, f: ClosedLoopFn | None, x0: Array, *, t_s: float, substeps: int, method: str,
+        step: StepFunction | None, wrap: StateMap | None, danger: DangerTest | None,
+        index_offset: int, engine: str,
+    ) -> None:
+        if step is not None:
+            substeps = 1  # a black-box simulator takes whole intervals
+        self.t_s, self.substeps, self.offset = t_s, substeps, index_offset
+        self.wrap, self.danger = wrap, danger
+        self._sub = 0
+        if engine not in ENGINES:
+            raise ValueError(f"`engine` must be one of {ENGINES}, got {engine!r}")
+        self.h = t_s / substeps
+        self.method = method
+        x = x0
+        if wrap is not None:
+            x = _apply(wrap, x, "wrap")
+        n, N = x.shape
+        self.n, self.N = n, N
+        _check_finite(x, 0.0, index_offset)
+        self.entered: NDArray[np.bool_] | None = None
+        self.first: Array | None = None
+        if danger is not None:
+            self.entered = np.zeros(N, dtype=bool)
+            self.first = np.full(N, np.inf)
+            _danger_update(danger, x, np.zeros(N), self.entered, self.first)
+        self.x = np.ascontiguousarray(x)
+        self.j = 0  # sampling intervals done
+        pol = getattr(f, "policy", None) if isinstance(f, ClosedLoop) else None
+        grid_pol = isinstance(pol, GridPolicy)
+        wrap_ok = wrap is None or _grid_wrap(wrap) is not None
+        can_compile = (step is None and grid_pol and wrap_ok and isinstance(f, ClosedLoop)
+                       and f.compiled is not None)
+        if engine == "auto":
+            engine = "compiled" if can_compile else ("buffered" if step is None and grid_pol
+                                                     else "generic")
+        elif engine == "compiled" and not can_compile:
+            raise ValueError(
+                "`engine` = 'compiled' needs closed_loop(F, GridPolicy, compiled=...), no "
+                "`step`, and `wrap` None or a Grid's wrap"
+            )
+        elif engine == "buffered" and not (step is None and grid_pol):
+            raise ValueError("`engine` = 'buffered' needs closed_loop(F, GridPolicy)")
+        self.engine = engine
+        self.step = step
+        self.f = f
+        self.buf = np.empty((1, n, N))
+        self.cbuf = np.empty((n, N, 0))
+        if engine == "compiled":
+            assert isinstance(f, ClosedLoop) and f.compiled is not None
+            assert isinstance(pol, GridPolicy)
+            self._setup_compiled(f, pol)
+        elif engine == "buffered":
+            self.tmp = np.empty((n, N))
+            self.acc = np.empty((n, N))
+
+    # -------------------------------------------------------------- compiled
+    def _setup_compiled(self, f: ClosedLoop, pol: GridPolicy) -> None:
+        assert f.compiled is not None
+        self.rhs, self.p = f.compiled
+        g = pol.grid
+        lo, dx, shape, strides, per = g.kernel_constants()
+        self.kc = (np.ascontiguousarray(pol.table.reshape(pol.n_inputs, -1)), lo, dx, shape,
+                   strides, per)
+        self.pbounds = (np.where(per, -np.inf, g.lo), np.where(per, np.inf, g.hi))
+        self.mode = OUTSIDE_MODES.index(pol.outside)
+        self.policy = pol
+        wg = None if self.wrap is None else _grid_wrap(self.wrap)
+        if wg is None:
+            self.wk = (False, np.zeros(self.n), np.ones(self.n), np.zeros(self.n, np.bool_))
+        else:
+            self.wk = (True, np.ascontiguousarray(wg.lo), np.where(wg.periodic, wg.hi - wg.lo,
+                       1.0), np.asarray(wg.periodic, dtype=np.bool_))
+
+    def _run_kernel(self, nsub: int, every: int, out: Array) -> None:
+        bad = np.full(self.N, -1, dtype=np.int64)
+        info = np.full(2, -1, dtype=np.int64)
+        bad_state = np.zeros(self.n)
+        table, lo, dx, shape, strides, per = self.kc
+        wrap_on, wlo, wL, wper = self.wk
+        s0 = self.j * self.substeps + self._sub
+        try:
+            _fused(self.rhs, self.p, self.x, s0, nsub, self.substeps, self.h,
+                   self.method == "euler", table, lo, dx, shape, strides, per,
+                   self.pbounds[0], self.pbounds[1], self.mode, wrap_on, wlo, wL, wper, every,
+                   out, bad, info, bad_state)
+        except numba.core.errors.TypingError as err:
+            raise TypeError(
+                "`compiled` rhs could not be called as rhs(x (n,), u (m,), p, out (n,)): "
+                f"{str(err).splitlines()[0]}"
+            ) from err
+        if info[0] >= 0:
+            self.policy(bad_state)  # raises GridPolicy's own message (outside='raise')
+            raise ValueError(f"GridPolicy: the state {bad_state} is outside the grid")
+        if np.any(bad >= 0):
+            g = int(bad[bad >= 0].min())
+            i = int(np.flatnonzero(bad == g)[0])
+            raise RolloutError(i + self.offset, (g // self.substeps) * self.t_s,
+                               self.x[:, i].copy())
+
+    def _advance_compiled(self, k: int, out: Array) -> None:
+        assert self.danger is not None  # without one, advance() runs the kernel itself
+        # every substep is kept for the danger test, in pieces of bounded memory
+        per_sub = 8 * self.n * self.N
+        total = k * self.substeps
+        piece = max(1, min(total, BLOCK_BYTES // max(per_sub, 1)))
+        done = 0
+        self._sub = 0
+        while done < total:
+            ns = min(piece, total - done)
+            g0 = self.j * self.substeps + done
+            store = np.empty((self.n, self.N, ns))  # the kernel writes (n, N, .) runs
+            scratch = store.transpose(2, 0, 1)
+            self._run_kernel(ns, 1, store)
+            self._danger_block(scratch, g0)
+            for r in range(ns):
+                g = g0 + r + 1
+                if g % self.substeps == 0:
+                    out[g // self.substeps - self.j - 1] = scratch[r]
+            done += ns
+            self._sub = done
+
+    def _danger_block(self, states: Array, g0: int) -> None:
+        assert self.danger is not None and self.entered is not None and self.first is not None
+        ns = states.shape[0]
+        flat = np.ascontiguousarray(states.transpose(1, 0, 2)).reshape(self.n, ns * self.N)
+        d = np.asarray(self.danger(flat))
+        if d.shape != (ns * self.N,):
+            raise ValueError(f"`danger` must return shape {(ns * self.N,)}, got {d.shape}")
+        d = d.astype(bool, copy=False).reshape(ns, self.N)
+        hit = d.any(axis=0) & ~self.entered
+        if hit.any():
+            r = np.argmax(d[:, hit], axis=0)
+            g = g0 + r  # 0-based global substep index; the time of substep g + 1
+            times = (g // self.substeps) * self.t_s + (g % self.substeps + 1) * self.h
+            self.first[hit] = times
+            self.entered |= hit
+
+    # -------------------------------------------------------------- numpy engines
+    def _one_generic(self, x: Array) -> Array:
+        if self.step is not None:
+            return np.asarray(self.step(x, self.t_s), dtype=float)
+        assert self.f is not None
+        return _METHODS[self.method](self.f, x, self.h)
+
+    def _one_buffered(self, x: Array) -> Array:
+        assert isinstance(self.f, ClosedLoop)
+        f, h, tmp, acc = self.f, self.h, self.tmp, self.acc
+        k1 = f(x)
+        if self.method == "euler":
+            np.multiply(k1, h, out=acc)
+            return acc + x
+        np.multiply(k1, 0.5 * h, out=tmp)
+        tmp += x
+        k2 = f(tmp)
+        np.multiply(k2, 0.5 * h, out=tmp)
+        tmp += x
+        k3 = f(tmp)
+        np.add(k2, k3, out=acc)
+        np.multiply(k3, h, out=tmp)
+        tmp += x
+        k4 = f(tmp)
+        acc *= 2.0  # the same operations, in the same order, as _rk4
+        acc += k1
+        acc += k4
+        acc *= h / 6.0
+        return acc + x
+
+    def _advance_numpy(self, k: int, out: Array) -> None:
+        one = self._one_buffered if self.engine == "buffered" else self._one_generic
+        x = self.x
+        for r in range(k):
+            j = self.j + r + 1
+            for sub in range(1, self.substeps + 1):
+                x = one(x)
+                if x.shape != (self.n, self.N):
+                    raise ValueError(
+                        f"the simulator returned shape {x.shape}, expected {(self.n, self.N)}"
+                    )
+                if self.wrap is not None:
+                    x = _apply(self.wrap, x, "wrap")
+                if self.danger is not None:
+                    assert self.entered is not None and self.first is not None
+                    _danger_update(self.danger, x, (j - 1) * self.t_s + sub * self.h,
+                                   self.entered, self.first)
+            self.x = x
+            _check_finite(x, j * self.t_s, self.offset)
+            out[r] = x
+
+    def advance(self, k: int) -> Array:
+        """States at the next ``k`` interval ends, shape ``(k, n, N)`` (a reused buffer)."""
+        if self.engine == "compiled" and self.danger is None:
+            # the kernel writes each trajectory's run contiguously, (n, N, k); the caller
+            # gets the (k, n, N) view
+            if self.cbuf.shape[2] != k:
+                self.cbuf = np.empty((self.n, self.N, k))
+            self._sub = 0
+            self._run_kernel(k * self.substeps, self.substeps, self.cbuf)
+            self.j += k
+            return self.cbuf.transpose(2, 0, 1)
+        if self.buf.shape[0] < k:
+            self.buf = np.empty((k, self.n, self.N))
+        out = self.buf[:k]
+        if self.engine == "compiled":
+            self._advance_compiled(k, out)
+        else:
+            self._advance_numpy(k, out)
+        self.j += k
+        return out
+
+    def block(self, remaining: int) -> int:
+        """Intervals per :meth:`advance` call: :data:`BLOCK_STEPS`, and
+        :data:`BLOCK_BYTES` of states at most."""
+        return max(1, min(remaining, BLOCK_STEPS, BLOCK_BYTES // max(8 * self.n * self.N, 1)))
+
+
 def rollout(
-    closed_loop: ClosedLoop | None,
+    closed_loop: ClosedLoopFn | None,
     x0: ArrayLike,
     *,
     t_s: float,
@@ -152,6 +644,7 @@ def rollout(
     index_offset: int = 0,
     wrap: StateMap | None = None,
     danger: DangerTest | None = None,
+    engine: str = "auto",
 ) -> Rollout:
     """Simulate ``N`` trajectories together and record them every ``record_every * t_s``.
 
@@ -159,13 +652,16 @@ def rollout(
     ----------
     closed_loop : callable or None
         Vectorized ``f(x)``, ``(n, N) -> (n, N)``; integrated with ``substeps`` fixed steps
-        of ``method`` per sampling interval ``t_s``. None when ``step`` is given.
+        of ``method`` per sampling interval ``t_s``. None when ``step`` is given. A
+        :class:`ClosedLoop` from :func:`closed_loop` with a grid policy runs a fused
+        engine (module docstring).
     x0 : array_like, shape (n, N)
         Initial states (one column per trajectory).
     t_s : float
         Sampling interval.
     n_steps : int
-        Number of intervals ``M``; the horizon is ``M * t_s``.
+        Number of intervals ``M``; the horizon is ``M * t_s``. ``M * substeps`` above
+        :data:`densafe.resources.MAX_STEPS` is refused at once.
     substeps : int
         Integrator steps per interval.
     method : {"rk4", "euler"}
@@ -174,24 +670,28 @@ def rollout(
         A black-box simulator ``x_{k+1} = step(x_k, t_s)``, ``(n, N) -> (n, N)``, used instead
         of integrating ``closed_loop``: all KDE needs is a simulator.
     record_every : int
-        Keep every k-th state (memory: ``(M / k + 1) * n * N`` floats).
+        Keep every k-th state. Memory: ``(M // k + 1) * n * N`` floats for the record plus
+        a block of at most :data:`BLOCK_BYTES`, whatever the horizon; a record that cannot
+        fit is refused before the simulation (MemoryError naming the sizes).
     index_offset : int
         Added to trajectory indices in error messages (for callers that chunk).
     wrap : callable, optional
         State-first ``(n, N) -> (n, N)`` map applied to the initial states and after every
         integrator step (or ``step`` call), e.g. :meth:`densafe.Grid.wrap` for periodic axes.
     danger : callable, optional
-        State-first danger test ``(n, N) -> bool (N,)``, evaluated at every simulated state:
+        State-first danger test ``(n, K) -> bool (K,)``, evaluated at every simulated state:
         the initial one and after every integrator substep (after ``wrap``), so a
         trajectory that crosses a thin danger set between recorded samples is caught as
-        long as one substep lands in it.
+        long as one substep lands in it. (The compiled engine calls it on blocks of states.)
+    engine : {"auto", "compiled", "buffered", "generic"}
+        Which engine runs (module docstring); "auto" picks the fastest that applies.
 
     Returns
     -------
     Rollout
         ``times`` of shape ``(R,)`` and ``states`` of shape ``(R, n, N)``, float64,
         ``R = n_steps // record_every + 1``; ``entered_danger`` and ``first_danger_time``
-        when ``danger`` is given.
+        when ``danger`` is given; ``engine``.
 
     Raises
     ------
@@ -203,6 +703,34 @@ def rollout(
         x = x[:, None]
     if x.ndim != 2:
         raise ValueError(f"`x0` must have shape (n, N), got {np.shape(x0)}")
+    n_steps, substeps, record_every = _check_sizes(t_s, n_steps, substeps, record_every)
+    check_steps(float(n_steps) * substeps,
+                f"rollout (`n_steps` = {n_steps} x `substeps` = {substeps})")
+    R = n_steps // record_every + 1
+    n, N = x.shape
+    check_memory(8.0 * n * N * (R + 16) + BLOCK_BYTES,
+                 f"rollout: recording {R} states (`n_steps` // `record_every` + 1) of "
+                 f"{n} x {N} (n x N)")
+    f = _check_callables(closed_loop, step, method, wrap, danger)
+    sim = _Stepper(f, x, t_s=float(t_s), substeps=substeps, method=method, step=step,
+                   wrap=wrap, danger=danger, index_offset=index_offset, engine=engine)
+    states = np.empty((R, n, N))
+    states[0] = sim.x
+    r = 1
+    while sim.j < n_steps:
+        j0 = sim.j
+        blk = sim.advance(sim.block(n_steps - j0))
+        for jj in range(blk.shape[0]):
+            if (j0 + jj + 1) % record_every == 0:
+                states[r] = blk[jj]
+                r += 1
+    times = t_s * record_every * np.arange(R, dtype=float)
+    return Rollout(times=times, states=states, t_s=float(t_s), record_every=record_every,
+                   entered_danger=sim.entered, first_danger_time=sim.first, engine=sim.engine)
+
+
+def _check_sizes(t_s: float, n_steps: int, substeps: int,
+                 record_every: int) -> tuple[int, int, int]:
     if not (np.isfinite(t_s) and t_s > 0):
         raise ValueError(f"`t_s` must be positive and finite, got {t_s}")
     if int(n_steps) != n_steps or n_steps < 0:
@@ -211,7 +739,13 @@ def rollout(
         raise ValueError(f"`substeps` must be a positive integer, got {substeps!r}")
     if int(record_every) != record_every or record_every < 1:
         raise ValueError(f"`record_every` must be a positive integer, got {record_every!r}")
-    n_steps, substeps, record_every = int(n_steps), int(substeps), int(record_every)
+    return int(n_steps), int(substeps), int(record_every)
+
+
+def _check_callables(
+    closed_loop: ClosedLoopFn | None, step: StepFunction | None, method: str,
+    wrap: StateMap | None, danger: DangerTest | None,
+) -> ClosedLoopFn | None:
     if wrap is not None and not callable(wrap):
         raise TypeError("`wrap` must be a callable state map wrap(x)")
     if danger is not None and not callable(danger):
@@ -221,54 +755,10 @@ def rollout(
             raise TypeError("`closed_loop` must be a callable f(x) when `step` is not given")
         if method not in _METHODS:
             raise ValueError(f"`method` must be one of {sorted(_METHODS)}, got {method!r}")
-        integ = _METHODS[method]
-        h = t_s / substeps
-        f = closed_loop
-
-        def one(x: Array) -> Array:
-            return integ(f, x, h)
-    else:
-        if not callable(step):
-            raise TypeError("`step` must be callable step(x, t_s)")
-        substeps, h = 1, t_s
-        sim = step
-
-        def one(x: Array) -> Array:
-            return np.asarray(sim(x, t_s), dtype=float)
-
-    N = x.shape[1]
-    entered: NDArray[np.bool_] | None = None
-    first: Array | None = None
-    if wrap is not None:
-        x = _apply(wrap, x, "wrap")
-    _check_finite(x, 0.0, index_offset)
-    if danger is not None:
-        entered = np.zeros(N, dtype=bool)
-        first = np.full(N, np.inf)
-        _danger_update(danger, x, 0.0, entered, first)
-    R = n_steps // record_every + 1
-    states = np.empty((R,) + x.shape)
-    states[0] = x
-    r = 1
-    for j in range(1, n_steps + 1):
-        for sub in range(1, substeps + 1):
-            x = one(x)
-            if x.shape != states.shape[1:]:
-                raise ValueError(
-                    f"the simulator returned shape {x.shape}, expected {states.shape[1:]}"
-                )
-            if wrap is not None:
-                x = _apply(wrap, x, "wrap")
-            if danger is not None:
-                assert entered is not None and first is not None
-                _danger_update(danger, x, (j - 1) * t_s + sub * h, entered, first)
-        _check_finite(x, j * t_s, index_offset)
-        if j % record_every == 0:
-            states[r] = x
-            r += 1
-    times = t_s * record_every * np.arange(R, dtype=float)
-    return Rollout(times=times, states=states, t_s=float(t_s), record_every=record_every,
-                   entered_danger=entered, first_danger_time=first)
+        return closed_loop
+    if not callable(step):
+        raise TypeError("`step` must be callable step(x, t_s)")
+    return None
 
 
 def _apply(fn: StateMap, x: Array, name: str) -> Array:
@@ -279,7 +769,7 @@ def _apply(fn: StateMap, x: Array, name: str) -> Array:
 
 
 def _danger_update(
-    danger: DangerTest, x: Array, t: float, entered: NDArray[np.bool_], first: Array
+    danger: DangerTest, x: Array, t: float | Array, entered: NDArray[np.bool_], first: Array
 ) -> None:
     d = np.asarray(danger(x))
     if d.shape != entered.shape:
@@ -287,7 +777,7 @@ def _danger_update(
     d = d.astype(bool, copy=False)
     new = d & ~entered
     if new.any():
-        first[new] = t
+        first[new] = t[new] if isinstance(t, np.ndarray) else t
         entered |= new
 
 

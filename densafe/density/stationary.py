@@ -29,12 +29,24 @@ import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.density.characteristics import characteristics
-from densafe.density.kde import check_bandwidth, default_bandwidth, kde_scatter
+from densafe.density.kde import (
+    bandwidth_from_moments,
+    check_bandwidth,
+    default_bandwidth,
+    kde_scatter,
+)
 from densafe.density.result import DensityError, DensityResult, MassCheck
-from densafe.density.rollout import _rk4, closed_loop, horizon_steps, rollout
+from densafe.density.rollout import (
+    _check_callables,
+    _rk4,
+    _Stepper,
+    closed_loop,
+    horizon_steps,
+)
 from densafe.grid import Grid
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil, system_matrix
+from densafe.resources import check_memory, check_steps
 from densafe.supply import Supply, as_generator
 
 __all__ = [
@@ -61,27 +73,36 @@ def _check_common(supply: Supply, kappa: float, ndim: int) -> float:
     return kappa
 
 
-def _as_closed_loop(dynamics: Any, policy: Any) -> Callable[[Array], Array]:
+def _as_closed_loop(dynamics: Any, policy: Any, compiled: Any = None) -> Callable[[Array], Array]:
     if policy is None:
         if not callable(dynamics):
             raise TypeError("`dynamics` must be callable: F(x, u) with a policy, or f(x)")
+        if compiled is not None:
+            raise TypeError("`compiled` needs `dynamics` F(x, u) and a `policy`")
         return dynamics  # type: ignore[no-any-return]
-    return closed_loop(dynamics, policy)
+    return closed_loop(dynamics, policy, compiled=compiled)
 
 
-def kde_sample_weights(kappa: float, t_s: float, n_steps: int, total: float, N: int) -> Array:
+def kde_sample_weights(
+    kappa: float, t_s: float, n_steps: int, total: float, N: int, *, start: int = 0,
+    stop: int | None = None,
+) -> Array:
     """Masses of the samples at ``j t_s``, ``j = 0..M`` (eq. 21), first one halved.
 
     ``m_j = exp(-kappa j t_s) t_s Phi_+ / N``; the sample at ``t = 0`` gets half weight
     (the trapezoid rule), which removes the rectangle rule's over-count of ``t_s Phi_+ / 2``.
+    ``start``/``stop`` give the slice ``j = start..stop-1`` alone (the same values), so a
+    streamed caller never holds all ``M + 1``.
 
     Returns
     -------
-    ndarray, shape (n_steps + 1,)
+    ndarray, shape (stop - start,), by default (n_steps + 1,)
     """
-    j = np.arange(n_steps + 1, dtype=float)
+    stop = n_steps + 1 if stop is None else int(stop)
+    j = np.arange(int(start), stop, dtype=float)
     m = np.exp(-kappa * t_s * j) * (t_s * total / N)  # eq. (21): sample mass
-    m[0] *= 0.5
+    if start == 0 and m.size:
+        m[0] *= 0.5
     return m
 
 
@@ -114,9 +135,17 @@ def density_kde(
     x0_weights: ArrayLike | None = None,
     danger: Callable[[Array], NDArray[np.bool_]] | None = None,
     max_chunk_bytes: float = 2e8,
+    compiled: Any = None,
+    engine: str = "auto",
     progress: bool = False,
 ) -> DensityResult:
     """``rho_s`` by kernel density estimation of simulated trajectories (eqs. 21-23).
+
+    **Streamed.** Each chunk of trajectories is simulated a block of
+    :data:`KDE_BLOCK` steps at a time and every block is scattered onto the grid at once,
+    so memory is ``O(chunk * n * KDE_BLOCK + grid)`` whatever the horizon: the
+    ``(M + 1) x N`` samples are never held. The samples and their masses are those of the
+    in-memory method (the sums differ only in the order of the additions, by rounding).
 
     Parameters
     ----------
@@ -129,20 +158,24 @@ def density_kde(
         ``phi_+``; initial states are drawn from ``phi_+ / Phi_+``.
     kappa : float
     n_trajectories : int
-        ``N``.
+        ``N``. A size whose initial states cannot fit in memory is refused at once
+        (MemoryError with the estimate).
     t_s : float
         Sampling interval. Refused (ValueError naming ``t_s``) when a recorded step of some
         trajectory near the grid moves farther than the kernel half-width ``h_k`` on an axis
-        ``k`` (``max|F| t_s > h``): its samples would skip nodes. Checked on every chunk,
-        the first (at most 1024 trajectories) before the bulk of the work.
+        ``k`` (``max|F| t_s > h``): its samples would skip nodes. Checked on every block,
+        the first chunk (at most 1024 trajectories) before the bulk of the work.
     horizon_tol : float
         ``M`` is the smallest with ``exp(-kappa M t_s) < horizon_tol`` (unless ``n_steps``).
+        ``M * substeps`` above :data:`densafe.resources.MAX_STEPS` is refused at once.
     substeps, method :
         Integrator steps per ``t_s`` and scheme (see :func:`rollout`).
     step : callable, optional
         Black-box simulator ``step(x, t_s)``; all that KDE needs.
     bandwidth : float or array_like, shape (n,), optional
-        ``h``; :func:`default_bandwidth` of the first chunk's samples when None.
+        ``h``; :func:`default_bandwidth` of the first chunk's samples when None (that chunk
+        is then held in memory if it fits in ``max_chunk_bytes``; otherwise it is
+        simulated twice, once for the weighted moments the rule needs and once to scatter).
     rng : Generator, int or None
         Seed or generator (a fixed seed gives common random numbers across calls).
     x0 : array_like, shape (n, N), optional
@@ -152,10 +185,16 @@ def density_kde(
         to 1), e.g. the weights of a quadrature of ``phi_+ / Phi_+``; equal when None.
         Trajectory ``i`` then carries ``N w_i`` times the mass of eq. (21).
     danger : callable, optional
-        State-first danger test ``(n, N) -> bool (N,)``, evaluated at every simulated
+        State-first danger test ``(n, K) -> bool (K,)``, evaluated at every simulated
         state (every integrator substep), not only at the samples or the nodes.
     max_chunk_bytes : float
-        Trajectories are simulated in chunks whose recorded states fit in this many bytes.
+        Bytes of the working set of one chunk of trajectories (a block of their states,
+        its samples and weights).
+    compiled : CompiledSystem or (rhs, p), optional
+        ``dynamics`` as a compiled right-hand side (:func:`closed_loop`): with a grid
+        policy the rollouts run in one compiled kernel.
+    engine : {"auto", "compiled", "buffered", "generic"}
+        The rollout engine (:func:`rollout`).
     progress : bool
         Show a tqdm bar over chunks.
 
@@ -167,30 +206,43 @@ def density_kde(
         ``mass_check``: ``sum(rho) dV = sum(masses) - outflow`` to rounding (each sample's
         kernel is normalized on the lattice, see :mod:`densafe.density.kde`).
         ``n_danger_trajectories`` and ``info["danger_trajectories"]`` (the first few as
-        ``(trajectory, time)``) when ``danger`` is given.
+        ``(trajectory, time)``) when ``danger`` is given; ``info["engine"]``.
     """
     kappa = _check_common(supply, kappa, grid.ndim)
     if step is None:
-        f: Callable[[Array], Array] | None = _as_closed_loop(dynamics, policy)
+        f: Callable[[Array], Array] | None = _as_closed_loop(dynamics, policy, compiled)
     else:
-        if dynamics is not None or policy is not None:
+        if dynamics is not None or policy is not None or compiled is not None:
             raise TypeError("give either `step` or `dynamics`/`policy`, not both")
         f = None
-    if danger is not None and not callable(danger):
-        raise TypeError("`danger` must be a callable test danger(x) -> bool (N,)")
+    f = _check_callables(f, step, method, None, danger)
     if not (np.isfinite(t_s) and t_s > 0):
         raise ValueError(f"`t_s` must be positive and finite, got {t_s}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"`substeps` must be a positive integer, got {substeps!r}")
+    substeps = int(substeps)
+    if n_steps is not None and (int(n_steps) != n_steps or n_steps < 0):
+        raise ValueError(f"`n_steps` must be a nonnegative integer, got {n_steps!r}")
+    M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
+    check_steps(float(M) * (1 if step is not None else substeps),
+                f"density_kde: the horizon (`n_steps` = {M:.4g} of `t_s` = {t_s:g}, "
+                f"x `substeps` = {substeps})")
+    n = grid.ndim
+    check_memory(16.0 * grid.size, f"density_kde: the density on {grid.size} grid nodes")
     gen = as_generator(rng)
     t0 = time.perf_counter()
     if x0 is None:
         if int(n_trajectories) != n_trajectories or n_trajectories < 1:
             raise ValueError(f"`n_trajectories` must be a positive integer, got {n_trajectories}")
         N = int(n_trajectories)
+        check_memory(8.0 * N * (3 * n + 4),
+                     f"density_kde: `n_trajectories` = {N:.4g} (their initial states, "
+                     f"{n} x {N:.4g} floats, and per-trajectory records)")
         X0 = supply.sample(N, gen)
     else:
         X0 = np.asarray(x0, dtype=float)
-        if X0.ndim != 2 or X0.shape[0] != grid.ndim:
-            raise ValueError(f"`x0` must have shape ({grid.ndim}, N), got {X0.shape}")
+        if X0.ndim != 2 or X0.shape[0] != n:
+            raise ValueError(f"`x0` must have shape ({n}, N), got {X0.shape}")
         N = X0.shape[1]
     if x0_weights is None:
         tw = np.ones(N)
@@ -203,47 +255,44 @@ def density_kde(
                 f"`x0_weights` must be {N} finite nonnegative weights, not all zero"
             )
         tw = tw * (N / tw.sum())
-    M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
-    masses = kde_sample_weights(kappa, t_s, M, supply.total, N)
-    h = None if bandwidth is None else check_bandwidth(bandwidth, grid.ndim, grid)
+    h = None if bandwidth is None else check_bandwidth(bandwidth, n, grid)
     wrap = grid.wrap if grid.any_periodic else None
-    chunk = max(1, min(N, int(max_chunk_bytes // (8 * grid.ndim * (M + 1)))))
-    first = min(chunk, PILOT_TRAJECTORIES)
+    B = max(1, min(M, KDE_BLOCK))
+    chunk = max(1, min(N, int(max_chunk_bytes // (8 * n * (B + 1) * 4))))
+    first = min(N, PILOT_TRAJECTORIES)  # the pilot: its block is small whatever the budget
     bounds = [(0, first)] + [(a, min(N, a + chunk)) for a in range(first, N, chunk)]
     it: Any = bounds
     if progress:
         from tqdm import tqdm
 
         it = tqdm(bounds, desc="kde", unit="chunk")
+    job = _KdeJob(grid, f, step, supply.total, kappa, t_s, M, substeps, method, wrap, danger,
+                  engine, N, B)
     rho = np.zeros(grid.shape)
     outflow = 0.0
     n_danger = 0
     offenders: list[tuple[int, float]] = []
-    t_sim = t_kde = 0.0
+    mode = "streamed"
     for a, b in it:
-        ts = time.perf_counter()
-        ro = rollout(
-            f, X0[:, a:b], t_s=t_s, n_steps=M, substeps=substeps, method=method,
-            step=step, index_offset=a, wrap=wrap, danger=danger,
-        )
-        tk = time.perf_counter()
-        # samples trajectory-major (neighbours in memory are neighbours in space)
-        samples = np.ascontiguousarray(ro.states.transpose(1, 2, 0).reshape(grid.ndim, -1))
-        weights = np.outer(tw[a:b], masses).ravel()
         if h is None:
-            h = default_bandwidth(grid, samples, weights)
-        check_sampling_interval(grid, ro.states, h, t_s, index_offset=a)
-        if ro.entered_danger is not None and ro.first_danger_time is not None:
-            hit = np.flatnonzero(ro.entered_danger)
+            if 8.0 * n * (b - a) * (M + 1) * 4 <= max_chunk_bytes:
+                h, out, sim = job.held(X0[:, a:b], tw[a:b], a, rho)
+                mode = "held pilot, then streamed"
+            else:
+                h = job.moments_bandwidth(X0[:, a:b], tw[a:b], a)
+                out, sim = job.stream(X0[:, a:b], tw[a:b], a, h, rho)
+                mode = "pilot simulated twice (moments, then scatter), then streamed"
+        else:
+            out, sim = job.stream(X0[:, a:b], tw[a:b], a, h, rho)
+        outflow += out
+        if sim.entered is not None and sim.first is not None:
+            hit = np.flatnonzero(sim.entered)
             n_danger += int(hit.size)
             for i in hit[: max(0, MAX_REPORTED - len(offenders))]:
-                offenders.append((int(i) + a, float(ro.first_danger_time[i])))
-        outflow += kde_scatter(grid, samples, weights, h, out=rho)
-        t_sim += tk - ts
-        t_kde += time.perf_counter() - tk
+                offenders.append((int(i) + a, float(sim.first[i])))
     assert h is not None
     expected = supply.total / kappa
-    deposited = float(masses.sum() * N)  # = Phi_+ captured / kappa
+    deposited = float(job.mass_sum(tw))  # = Phi_+ captured / kappa
     captured = float(kappa * deposited / supply.total)
     measured = float(rho.sum() * grid.cell_volume)
     check = MassCheck.compare(
@@ -252,7 +301,8 @@ def density_kde(
     )
     info: dict[str, Any] = {
         "bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N, "chunk": chunk,
-        "outflow": outflow, "outflow_fraction": outflow / deposited,
+        "block": B, "outflow": outflow, "outflow_fraction": outflow / deposited,
+        "engine": job.engine, "streaming": mode,
     }
     if danger is not None:
         info["danger_trajectories"] = offenders
@@ -263,15 +313,121 @@ def density_kde(
         expected_mass=expected,
         captured_fraction=captured,
         n_samples=N * (M + 1),
-        timings={"sample": t_sim, "kde": t_kde, "total": time.perf_counter() - t0},
+        timings={"sample": job.t_sim, "kde": job.t_kde, "total": time.perf_counter() - t0},
         info=info,
         mass_check=check,
         n_danger_trajectories=n_danger if danger is not None else None,
     )
 
 
+#: Time steps scattered together by :func:`density_kde` (per chunk of trajectories).
+KDE_BLOCK = 32
+
+
+class _KdeJob:
+    """The streamed simulate-and-scatter loop of :func:`density_kde`, one chunk at a time."""
+
+    def __init__(self, grid: Grid, f: Callable[[Array], Array] | None, step: Any,
+                 total: float, kappa: float, t_s: float, M: int, substeps: int, method: str,
+                 wrap: Any, danger: Any, engine: str, N: int, B: int) -> None:
+        self.grid, self.f, self.step, self.total, self.kappa = grid, f, step, total, kappa
+        self.t_s, self.M, self.substeps, self.method = t_s, M, substeps, method
+        self.wrap, self.danger, self.engine, self.N, self.B = wrap, danger, engine, N, B
+        self.t_sim = self.t_kde = 0.0
+        self._mass_blocks: list[float] = []
+
+    def stepper(self, x0: Array, a: int, danger: bool = True) -> _Stepper:
+        sim = _Stepper(self.f, np.array(x0, dtype=float), t_s=self.t_s,
+                       substeps=self.substeps, method=self.method, step=self.step,
+                       wrap=self.wrap, danger=self.danger if danger else None,
+                       index_offset=a, engine=self.engine)
+        self.engine = sim.engine
+        return sim
+
+    def masses(self, start: int, stop: int) -> Array:
+        return kde_sample_weights(self.kappa, self.t_s, self.M, self.total, self.N,
+                                  start=start, stop=stop)
+
+    def mass_sum(self, tw: Array) -> float:
+        # sum over all samples of tw_i m_j = sum(tw) * sum_j m_j, block by block
+        s = 0.0
+        for j0 in range(0, self.M + 1, 1 << 16):
+            s += float(self.masses(j0, min(self.M + 1, j0 + (1 << 16))).sum())
+        return s * float(tw.sum())
+
+    def blocks(self, sim: _Stepper) -> Any:
+        """Yield ``(j0, states)``: states ``(k + 1, n, Nc)`` at steps ``j0 .. j0 + k``."""
+        prev = sim.x.copy()
+        if self.M == 0:
+            yield 0, prev[None]
+            return
+        while sim.j < self.M:
+            j0 = sim.j
+            ts = time.perf_counter()
+            blk = sim.advance(min(self.B, self.M - j0))
+            self.t_sim += time.perf_counter() - ts
+            states = np.concatenate([prev[None], blk])
+            prev = blk[-1].copy()
+            yield j0, states
+
+    def stream(self, x0: Array, tw: Array, a: int, h: Array, rho: Array) -> tuple[float, Any]:
+        sim = self.stepper(x0, a)
+        outflow = 0.0
+        for j0, states in self.blocks(sim):
+            tk = time.perf_counter()
+            check_sampling_interval(self.grid, states, h, self.t_s, index_offset=a,
+                                    step_offset=j0)
+            sel = states if j0 == 0 else states[1:]  # step j0 was scattered with the last block
+            js = j0 if j0 == 0 else j0 + 1
+            samples = np.ascontiguousarray(sel.transpose(1, 2, 0)).reshape(self.grid.ndim, -1)
+            weights = np.outer(tw, self.masses(js, js + sel.shape[0])).ravel()
+            outflow += kde_scatter(self.grid, samples, weights, h, out=rho)
+            self.t_kde += time.perf_counter() - tk
+        return outflow, sim
+
+    def held(self, x0: Array, tw: Array, a: int, rho: Array) -> tuple[Array, float, Any]:
+        """The pilot chunk, held whole: the in-memory method exactly (default bandwidth)."""
+        sim = self.stepper(x0, a)
+        n, Nc = x0.shape
+        states = np.empty((self.M + 1, n, Nc))
+        for j0, blk in self.blocks(sim):
+            states[j0:j0 + blk.shape[0]] = blk
+        tk = time.perf_counter()
+        samples = np.ascontiguousarray(states.transpose(1, 2, 0).reshape(n, -1))
+        weights = np.outer(tw, self.masses(0, self.M + 1)).ravel()
+        h = default_bandwidth(self.grid, samples, weights)
+        check_sampling_interval(self.grid, states, h, self.t_s, index_offset=a)
+        outflow = kde_scatter(self.grid, samples, weights, h, out=rho)
+        self.t_kde += time.perf_counter() - tk
+        return h, outflow, sim
+
+    def moments_bandwidth(self, x0: Array, tw: Array, a: int) -> Array:
+        """:func:`default_bandwidth` of the pilot's samples from streamed weighted moments."""
+        sim = self.stepper(x0, a, danger=False)
+        n = x0.shape[0]
+        c = sim.x.mean(axis=1)  # a shift for the one-pass variance
+        sw = sww = 0.0
+        s1 = np.zeros(n)
+        s2 = np.zeros(n)
+        for j0, states in self.blocks(sim):
+            sel = states if j0 == 0 else states[1:]
+            js = j0 if j0 == 0 else j0 + 1
+            w = np.outer(self.masses(js, js + sel.shape[0]), tw)  # (k, Nc)
+            d = sel - c[None, :, None]
+            sw += float(w.sum())
+            sww += float((w * w).sum())
+            s1 += np.einsum("jk,jik->i", w, d)
+            s2 += np.einsum("jk,jik->i", w, d * d)
+        if not sw > 0:
+            return bandwidth_from_moments(self.grid, np.zeros(n), 0.0)
+        mean = s1 / sw
+        sd = np.sqrt(np.maximum(s2 / sw - mean * mean, 0.0))
+        return bandwidth_from_moments(self.grid, sd, sw * sw / sww)
+
+
 def check_sampling_interval(
-    grid: Grid, states: Array, bandwidth: ArrayLike, t_s: float, *, index_offset: int = 0
+    grid: Grid, states: Array, bandwidth: ArrayLike, t_s: float, *, index_offset: int = 0,
+    step_offset: int = 0,
 ) -> float:
     """Refuse a KDE sampling interval too coarse for the bandwidth.
 
@@ -290,6 +446,8 @@ def check_sampling_interval(
     t_s : float
     index_offset : int
         Added to trajectory indices in the message.
+    step_offset : int
+        The step index of ``states[0]`` (a streamed block), for the times in the message.
 
     Returns
     -------
@@ -325,8 +483,9 @@ def check_sampling_interval(
             raise ValueError(
                 f"`t_s` = {t_s:g} is too coarse for the KDE bandwidth: trajectory "
                 f"{int(i) + index_offset} moves {m:.4g} on axis {k} in one recorded step "
-                f"(t = {j * t_s:g} to {(j + 1) * t_s:g}), more than the kernel half-width "
-                f"h = {h[k]:.4g} (max|F| t_s > h), so its samples skip nodes; use "
+                f"(t = {(j + step_offset) * t_s:g} to {(j + step_offset + 1) * t_s:g}), more "
+                f"than the kernel half-width h = {h[k]:.4g} (max|F| t_s > h), so its samples "
+                f"skip nodes; use "
                 f"t_s <= {t_s * h[k] / m:.3g} or a wider `bandwidth`"
             )
         worst = max(worst, m / h[k])
