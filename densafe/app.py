@@ -84,7 +84,12 @@ def _synthesize(sc: Scenario, problem: Any, out_dir: Path, resume: bool,
         return synthesize_petsc(problem, sc.grid(), sc.synthesis,
                                 density_options=sc.density_options(), root=0,
                                 progress=progress and _mpi_rank(backend) == 0)
-    return synthesize(problem, sc.grid(), sc.synthesis, density_options=sc.density_options(),
+    opts = dict(sc.density_options())
+    if sc.synthesis.density == "kde":
+        compiled = sc.system.compiled(sc.params)
+        if compiled is not None:
+            opts.setdefault("compiled", compiled)  # the fused rollout engine (same states)
+    return synthesize(problem, sc.grid(), sc.synthesis, density_options=opts,
                       checkpoint_dir=out_dir, resume=resume, progress=progress)
 
 

@@ -366,9 +366,68 @@ def interp_many(values, pts, lo, dx, shape, strides, periodic, out, blo, bhi, mo
 
 
 @numba.njit(cache=True)
-def interp_point(values, x, lo, dx, shape, strides, periodic, out, q):  # type: ignore[no-untyped-def]
-    """:func:`interp_many` at one state ``x`` (n,), clamped, into ``out[:, q]``."""
+def interp_workspace(n):  # type: ignore[no-untyped-def]
+    """Scratch ``(frac, step, w, off)`` of :func:`interp_point_ws` for states of ``n`` axes."""
+    return (np.empty(n), np.empty(n, np.int64), np.empty(1 << n), np.empty(1 << n, np.int64))
+
+
+@numba.njit(cache=True)
+def interp_point_ws(  # type: ignore[no-untyped-def]
+    values, x, lo, dx, shape, strides, periodic, out, q, frac, step, w, off
+):
+    """:func:`interp_many`'s arithmetic at one state ``x`` (n,), clamped, into ``out[:, q]``.
+
+    Allocation-free for loops that interpolate one state at a time (compiled simulators):
+    the scratch comes from :func:`interp_workspace`. A non-finite state gives NaN. Tested
+    equal to :func:`interp_many` bit for bit.
+    """
     n = x.shape[0]
-    pts = x.reshape(n, 1)
-    inf = np.full(n, np.inf)
-    interp_many(values, pts, lo, dx, shape, strides, periodic, out[:, q:q + 1], -inf, inf, 0)
+    nc = values.shape[0]
+    for k in range(n):
+        if not np.isfinite(x[k]):
+            for c in range(nc):
+                out[c, q] = np.nan
+            return
+    base = 0
+    for k in range(n):
+        t = (x[k] - lo[k]) / dx[k]
+        nk = shape[k]
+        if periodic[k]:
+            t = t - nk * np.floor(t / nk)
+            if t >= nk:
+                t = 0.0
+            i = int(t)
+            if i > nk - 1:
+                i = nk - 1
+            frac[k] = t - i
+            step[k] = strides[k] if i < nk - 1 else -(nk - 1) * strides[k]
+        else:
+            top = nk - 1
+            t = min(max(t, 0.0), float(top))
+            i = min(int(t), top - 1)
+            frac[k] = t - i
+            step[k] = strides[k]
+        base += i * strides[k]
+    w[0] = 1.0
+    off[0] = base
+    cnt = 1
+    for k in range(n):
+        fk = frac[k]
+        sk = step[k]
+        for j in range(cnt):
+            w[j + cnt] = w[j] * fk
+            off[j + cnt] = off[j] + sk
+            w[j] *= 1.0 - fk
+        cnt *= 2
+    for c in range(nc):
+        acc = 0.0
+        for j in range(1 << n):
+            acc += w[j] * values[c, off[j]]
+        out[c, q] = acc
+
+
+@numba.njit(cache=True)
+def interp_point(values, x, lo, dx, shape, strides, periodic, out, q):  # type: ignore[no-untyped-def]
+    """:func:`interp_point_ws` with scratch of its own (one-off calls)."""
+    frac, step, w, off = interp_workspace(x.shape[0])
+    interp_point_ws(values, x, lo, dx, shape, strides, periodic, out, q, frac, step, w, off)

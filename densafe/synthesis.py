@@ -540,7 +540,7 @@ def synthesize(
     # what changes the iterates; max_iter and checkpoint_every may differ on resume
     settings_desc = {k: v for k, v in st.to_dict().items()
                      if k not in ("max_iter", "checkpoint_every")} | {
-        "density_options": {k: v for k, v in opts.items() if k != "danger"}}
+        "density_options": {k: v for k, v in opts.items() if k not in ("danger", "compiled")}}
     parts = _fingerprint_parts(grid, problem, settings_desc)
     fp = _fingerprint(parts)
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)

@@ -13,7 +13,7 @@ Two engines:
 - ``"compiled"``: a numba loop over runs, for systems that give a :class:`CompiledSystem`
   (right-hand side, nominal controller and signed distance as ``@njit`` functions); the
   controller is a :class:`~densafe.policy.GridPolicy` (through
-  :func:`densafe.grid.interp_point`) or the nominal controller itself.
+  :func:`densafe.grid.interp_point_ws`) or the nominal controller itself.
 
 Per controller the report gives the unsafe count and its Clopper-Pearson bound, the
 clearance (the per-run smallest signed distance: median and worst), the goal fraction,
@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
-from densafe.grid import Grid, interp_point
+from densafe.grid import Grid, interp_point_ws, interp_workspace
 from densafe.policy import GridPolicy
 from densafe.problem import QuadraticCost, SafeControlProblem
 from densafe.resources import check_memory, check_steps
@@ -211,9 +211,10 @@ class VerificationReport:
 # ---------------------------------------------------------------------- compiled engine
 @numba.njit(cache=True)
 def _control(nominal, p, x, use_grid, table, lo, dx, shape, strides, periodic, clip,  # type: ignore[no-untyped-def]
-             u_lo, u_hi, u2, u):
+             u_lo, u_hi, u2, u, ws):
     if use_grid:
-        interp_point(table, x, lo, dx, shape, strides, periodic, u2, 0)
+        interp_point_ws(table, x, lo, dx, shape, strides, periodic, u2, 0, ws[0], ws[1], ws[2],
+                        ws[3])
         for j in range(u.shape[0]):
             u[j] = u2[j, 0]
     else:
@@ -242,6 +243,7 @@ def _mc_kernel(rhs, nominal, distance, p, x0, dt, n_steps, use_grid, table, lo, 
     u = np.empty(m)
     u0 = np.empty(m)
     u2 = np.empty((m, 1))
+    ws = interp_workspace(n)
     for i in range(x0.shape[1]):
         for a in range(n):
             x[a] = x0[a, i]
@@ -256,7 +258,7 @@ def _mc_kernel(rhs, nominal, distance, p, x0, dt, n_steps, use_grid, table, lo, 
         w = 1.0
         for k in range(n_steps):
             _control(nominal, p, x, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u)
+                     u_lo, u_hi, u2, u, ws)
             nominal(x, p, u0)
             q = 0.0  # eq. (26): (u - u0)^T R (u - u0)
             for a in range(m):
@@ -268,17 +270,17 @@ def _mc_kernel(rhs, nominal, distance, p, x0, dt, n_steps, use_grid, table, lo, 
             for a in range(n):
                 xs[a] = x[a] + 0.5 * dt * k1[a]
             _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u)
+                     u_lo, u_hi, u2, u, ws)
             rhs(xs, u, p, k2)
             for a in range(n):
                 xs[a] = x[a] + 0.5 * dt * k2[a]
             _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u)
+                     u_lo, u_hi, u2, u, ws)
             rhs(xs, u, p, k3)
             for a in range(n):
                 xs[a] = x[a] + dt * k3[a]
             _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u)
+                     u_lo, u_hi, u2, u, ws)
             rhs(xs, u, p, k4)
             finite = True
             for a in range(n):

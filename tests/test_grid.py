@@ -47,3 +47,27 @@ def test_interpolation_validates_shapes():
         g.interpolate(np.zeros((4, 3)), np.zeros((2, 1)))
     with pytest.raises(ValueError, match="x"):
         g.interpolate(np.zeros((3, 3)), np.zeros((3, 1)))
+
+
+def test_point_kernel_equals_the_batch_kernel_bit_for_bit():
+    from densafe.grid import interp_many, interp_point, interp_point_ws, interp_workspace
+
+    rng = np.random.default_rng(3)
+    g = Grid([-1.0, 0.0, -np.pi], [1.0, 2.0, np.pi], (7, 5, 8), periodic=[False, False, True])
+    vals = rng.normal(size=(2, g.size))
+    pts = rng.uniform([-1.5, -0.5, -10.0], [1.5, 2.5, 10.0], (200, 3)).T.copy()
+    pts[:, 0] = [np.nan, 0.0, 0.0]
+    pts[:, 1] = [0.2, np.inf, 1.0]
+    c = g.kernel_constants()
+    inf = np.full(3, np.inf)
+    batch = np.empty((2, pts.shape[1]))
+    interp_many(vals, pts, *c, batch, -inf, inf, 0)
+    one, two = np.empty_like(batch), np.empty_like(batch)
+    ws = interp_workspace(3)
+    for q in range(pts.shape[1]):
+        x = np.ascontiguousarray(pts[:, q])
+        interp_point_ws(vals, x, *c, one, q, *ws)
+        interp_point(vals, x, *c, two, q)
+    np.testing.assert_array_equal(one, batch)
+    np.testing.assert_array_equal(two, batch)
+    assert np.isnan(batch[:, :2]).all() and np.isfinite(batch[:, 2:]).all()
