@@ -3,6 +3,7 @@ the t_s refusal, periodic axes, and convergence orders against a closed-form den
 
 import numpy as np
 import pytest
+from scipy.integrate import trapezoid  # np.trapezoid needs numpy >= 2
 from scipy.linalg import expm
 
 from densafe.density import (
@@ -183,7 +184,7 @@ def test_kde_on_a_periodic_axis_wraps_rollouts_and_keeps_all_mass():
     x1 = g.axes[0]
     dist = (x1[:, None] - 0.5 - t[None]) % 2.0
     dist = np.minimum(dist, 2.0 - dist)
-    ref = np.trapezoid(np.exp(-dist**2 / 0.02) / np.sqrt(0.02 * np.pi)
+    ref = trapezoid(np.exp(-dist**2 / 0.02) / np.sqrt(0.02 * np.pi)
                        * np.exp(-0.5 * t)[None], t, axis=1)
     ref *= r.captured_fraction / (1 - np.exp(-0.5 * 14))
     assert np.abs(marg - ref).max() < 0.1 * ref.max()  # statistical and kernel error

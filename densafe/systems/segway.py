@@ -36,6 +36,7 @@ import numba
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import trapezoid  # np.trapezoid needs numpy >= 2
 
 from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem, as_input_box
 from densafe.supply import TruncatedGaussian
@@ -726,7 +727,7 @@ def tip_in_obstacle_probability(supply: TruncatedGaussian, params: Params) -> fl
 
     th = np.linspace(lo[2], hi[2], 201)
     w = tn(2).pdf(th)
-    w = w / np.trapezoid(w, th)
+    w = w / trapezoid(w, th)
     z0 = pole_tip(np.stack([np.zeros_like(th), np.zeros_like(th), th, np.zeros_like(th)]),
                   params.constants)
     cx, cy = params.obstacle_center
@@ -736,7 +737,7 @@ def tip_in_obstacle_probability(supply: TruncatedGaussian, params: Params) -> fl
     s2 = np.clip(cx + half - z0[0], lo[0], hi[0])
     ps = tn(0)
     mass = np.where(h2 > 0, ps.cdf(s2) - ps.cdf(s1), 0.0)
-    return float(np.trapezoid(w * mass, th))
+    return float(trapezoid(w * mass, th))
 
 
 def check(params: Params, supply: Any, grid: Any) -> None:
