@@ -81,9 +81,10 @@ def _synthesize(sc: Scenario, problem: Any, out_dir: Path, resume: bool,
     if backend == "petsc":
         from densafe.backends.petsc import synthesize_petsc
 
-        return synthesize_petsc(problem, sc.grid(), sc.synthesis,
+        result: SynthesisResult = synthesize_petsc(problem, sc.grid(), sc.synthesis,
                                 density_options=sc.density_options(), root=0,
                                 progress=progress and _mpi_rank(backend) == 0)
+        return result
     opts = dict(sc.density_options())
     if sc.synthesis.density == "kde":
         compiled = sc.system.compiled(sc.params)

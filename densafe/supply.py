@@ -365,7 +365,8 @@ class TruncatedGaussian(Gaussian):
             a = ((self.lo - self.mean) / sd)[:, None]
             b = ((self.hi - self.mean) / sd)[:, None]
             z = stats.truncnorm.rvs(a, b, size=(self.ndim, N), random_state=gen)
-            return self.mean[:, None] + sd[:, None] * z
+            result: Array = self.mean[:, None] + sd[:, None] * z
+            return result
         out = np.empty((self.ndim, N))
         got = 0
         tries = 0
@@ -505,4 +506,5 @@ class SampleSupply(Supply):
             idx = np.where(per, (i0 + bits) % shape, i0 + bits)  # node 0 follows node n-1
             flat = np.sum(idx * strides, axis=0)
             np.add.at(out, flat, w)
-        return out.reshape(grid.shape) * (self.total / S / grid.cell_volume)
+        result: Array = out.reshape(grid.shape) * (self.total / S / grid.cell_volume)
+        return result

@@ -114,7 +114,8 @@ class Rollout:
     @property
     def final(self) -> Array:
         """States at the last recorded time, shape ``(n, N)``."""
-        return self.states[-1]
+        result: Array = self.states[-1]
+        return result
 
 
 def horizon_steps(kappa: float, t_s: float, tol: float = 1e-3) -> int:
@@ -628,7 +629,7 @@ class _Stepper:
     def block(self, remaining: int) -> int:
         """Intervals per :meth:`advance` call: :data:`BLOCK_STEPS`, and
         :data:`BLOCK_BYTES` of states at most."""
-        return max(1, min(remaining, BLOCK_STEPS, BLOCK_BYTES // max(8 * self.n * self.N, 1)))
+        return int(max(1, min(remaining, BLOCK_STEPS, BLOCK_BYTES // max(8 * self.n * self.N, 1))))
 
 
 def rollout(

@@ -114,7 +114,7 @@ class System:
 
     def distance(self, params: Any) -> Callable[[Any], Any] | None:
         f = getattr(self.module, "distance", None)
-        return None if f is None else f(params)  # type: ignore[no-any-return]
+        return None if f is None else f(params)
 
     def danger(self, params: Any) -> Callable[[Any], Any]:
         f = getattr(self.module, "danger", None)
@@ -130,7 +130,7 @@ class System:
 
     def goal(self, params: Any) -> Callable[[Any], Any] | None:
         f = getattr(self.module, "goal", None)
-        return None if f is None else f(params)  # type: ignore[no-any-return]
+        return None if f is None else f(params)
 
     @property
     def goal_mode(self) -> str:

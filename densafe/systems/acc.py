@@ -115,7 +115,8 @@ def u0(params: Params) -> Callable[[Array], Array]:
     def u(x: Array) -> Array:
         v = _states(x)[0]
         F = resistance(p, v) - p.mass * p.cruise_gain * (v - p.v_des)
-        return np.clip(F / (p.mass * p.g), -p.c_d, p.c_a)[None]
+        result: Array = np.clip(F / (p.mass * p.g), -p.c_d, p.c_a)[None]
+        return result
 
     return u
 

@@ -310,7 +310,8 @@ def lqr_gain(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> Array:
 
 def sat(z: ArrayLike, eta: float) -> Array:
     """The symmetric saturation ``Sat_eta(z) = clip(z, -eta, eta)`` of eq. (25)."""
-    return np.clip(np.asarray(z, dtype=float), -eta, eta)
+    result: Array = np.clip(np.asarray(z, dtype=float), -eta, eta)
+    return result
 
 
 @dataclass(frozen=True, eq=False)
@@ -618,8 +619,9 @@ def distance(params: Params) -> Callable[[Array], Array]:
 
     def d(x: Array) -> Array:
         xa = _states(x)
-        return np.minimum(obstacle_signed_distance(xa, obs, p),
+        result: Array = np.minimum(obstacle_signed_distance(xa, obs, p),
                           (tm - np.abs(xa[2])) * (p.L + p.r))
+        return result
 
     return d
 

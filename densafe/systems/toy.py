@@ -34,7 +34,8 @@ DEFAULT_T_S = 0.04
 
 def toy_closed_loop(x: Array) -> Array:
     """``f(x) = A x``, state-first ``(2, *b) -> (2, *b)``."""
-    return np.einsum("ij,j...->i...", A_TOY, x)
+    result: Array = np.einsum("ij,j...->i...", A_TOY, x)
+    return result
 
 
 def toy_divergence(x: Array) -> Array:
