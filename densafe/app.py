@@ -467,7 +467,8 @@ def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bo
         ver = verify_scenario(sc, res.controller(), samples=n_ver, progress=progress)
     except KeyboardInterrupt as err:
         raise Interrupted(f"interrupted during the verification: nothing of this run was "
-                          f"written but its final checkpoint {ck}") from err
+                          f"written but its final checkpoint {ck}; `densafe run ... --out "
+                          f"{out_dir} --resume` restarts from it") from err
     t_ver = time.perf_counter() - t1
     run_id = _new_run_id()
     code = _exit_code(res.converged, ver)

@@ -29,7 +29,7 @@ BOX = 4.0
 #: Defaults of :func:`densafe.app.run_toy` (and of ``densafe toy``).
 DEFAULT_SAMPLES = 50_000
 DEFAULT_GRID = 161
-DEFAULT_T_S = 0.04
+DEFAULT_T_S = 0.025  # the KDE refuses 0.04 (a step moves farther than h = 0.075)
 
 
 def toy_closed_loop(x: Array) -> Array:
