@@ -19,13 +19,13 @@ Exit codes
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import zipfile
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
+
+from densafe.signals import sigterm_as_interrupt
 
 EXIT_BAD_INPUT, EXIT_INTERRUPTED = 2, 130
 
@@ -207,23 +207,6 @@ def _one_line(err: BaseException) -> str:
     return first
 
 
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM ends the command as Ctrl-C does (a checkpoint, exit 130), main thread only."""
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    try:
-        old = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``densafe`` with ``argv``; returns the exit code (module docstring)."""
     try:
@@ -231,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help (0) or a bad argument (2, one line already printed)
         return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             return int(args.func(args))
     except KeyboardInterrupt as err:
         detail = str(err) if str(err) and not str(err).startswith("signal") else "interrupted"

@@ -43,10 +43,8 @@ import hashlib
 import inspect
 import json
 import math
-import signal
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,6 +62,7 @@ from densafe.io import atomic_savez, atomic_write_json, grid_from_axes, load_npz
 from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
 from densafe.resources import check_memory, hjb_bytes
+from densafe.signals import check_interrupt, sigterm_as_interrupt
 from densafe.supply import as_generator
 
 __all__ = [
@@ -373,24 +372,6 @@ def _read_checkpoint(ckdir: Path, fingerprint: str, parts: dict[str, str],
             "pending": rho is not None, "rho": rho}
 
 
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM into KeyboardInterrupt (so that it checkpoints), main thread only."""
-    try:
-        old = signal.signal(signal.SIGTERM, _raise_interrupt)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 # ------------------------------------------------------------------------- helpers
 def cost_scale(problem: SafeControlProblem, grid: Grid) -> float:
     """``S``: the range of the running cost over the grid nodes and the input box.
@@ -599,7 +580,7 @@ def synthesize(
     converged = False
     message = ""
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             while state["k"] < st.max_iter:
                 t0 = time.perf_counter()
                 sigma_used = state["sigma"]
@@ -674,6 +655,7 @@ def synthesize(
                 state["pending"], state["rho"] = False, None
                 if ckdir is not None and state["k"] % st.checkpoint_every == 0:
                     checkpoint()
+                check_interrupt()  # a SIGTERM swallowed inside a compiler callback
     except KeyboardInterrupt:
         checkpoint()
         if bar is not None:
