@@ -93,7 +93,8 @@ def test_two_input_integrator_converges_with_defaults():
 def dubins_problem(shape=(61, 41, 32)) -> tuple[SafeControlProblem, Grid]:
     speed, wmax, gain = 1.0, 1.5, 2.0
     goal = np.array([2.0, 0.0])
-    centre, radius = np.array([0.0, 0.0]), 0.5
+    # off the start-goal line: no dividing surface through the supply (see dubins.toml)
+    centre, radius = np.array([0.0, -0.35]), 0.5
 
     def wrap(a):
         return (a + np.pi) % (2 * np.pi) - np.pi
