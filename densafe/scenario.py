@@ -53,14 +53,16 @@ from typing import Any
 
 import numpy as np
 
+from densafe.density.stationary import METHODS as DENSITY_FUNCTIONS
 from densafe.grid import Grid
 from densafe.problem import SafeControlProblem
 from densafe.resources import MAX_STEPS
 from densafe.supply import TruncatedGaussian
+from densafe.synthesis import SynthesisSettings
 from densafe.systems import System, load_system, params_to_dict
 
 __all__ = ["Scenario", "VerifySettings", "load_scenario", "list_scenarios", "scenario_path",
-           "scenario_from_dict", "parse_override", "merge", "synthesis_settings_class"]
+           "scenario_from_dict", "parse_override", "merge"]
 
 SECTIONS = ("system", "grid", "supply", "synthesis", "density", "verify")
 TOP_KEYS = ("base",) + SECTIONS
@@ -151,57 +153,10 @@ class VerifySettings:
                         f" in all, more than the limit {MAX_RUN_STEPS:.0e}")
 
 
-@dataclass(frozen=True)
-class _FallbackSynthesisSettings:
-    """The ``[synthesis]`` contract while :mod:`densafe.synthesis` lacks SynthesisSettings."""
-
-    density: str = "kde"
-    tol: float = 1e-3
-    eps: float | None = None
-    rho_max: float = 0.0
-    step: str = "auto"
-    alpha: float = 1.0
-    max_iter: int = 100
-    seed: int = 0
-    checkpoint_every: int = 10
-
-    def __post_init__(self) -> None:
-        if self.density not in ("kde", "adjoint", "characteristics"):
-            raise _fail("synthesis.density", f"must be kde, adjoint or characteristics, got "
-                        f"{self.density!r}")
-        if self.step not in ("auto", "fixed"):
-            raise _fail("synthesis.step", f"must be auto or fixed, got {self.step!r}")
-        _num("synthesis.tol", self.tol, positive=True)
-        if self.eps is not None:
-            _num("synthesis.eps", self.eps, positive=True)
-        if _num("synthesis.rho_max", self.rho_max) < 0:
-            raise _fail("synthesis.rho_max", f"must be non-negative, got {self.rho_max}")
-        _num("synthesis.alpha", self.alpha, positive=True)
-        _int("synthesis.max_iter", self.max_iter, 1)
-        _int("synthesis.seed", self.seed, 0)
-        _int("synthesis.checkpoint_every", self.checkpoint_every, 1)
-
-
-def synthesis_settings_class() -> type:
-    """``densafe.synthesis.SynthesisSettings`` when the core has it, else the same contract."""
-    from densafe import synthesis
-
-    cls = getattr(synthesis, "SynthesisSettings", None)
-    return cls if cls is not None else _FallbackSynthesisSettings
-
-
-def _density_function(method: str) -> Any:
-    from densafe.density import stationary
-
-    fn = {"kde": "density_kde", "adjoint": "density_adjoint",
-          "characteristics": "density_characteristics"}[method]
-    return getattr(stationary, fn)
-
-
 def density_option_names(method: str) -> tuple[str, ...]:
     """The ``[density]`` keys the method takes (its keyword options, less those the
     synthesis sets itself)."""
-    sig = inspect.signature(_density_function(method))
+    sig = inspect.signature(DENSITY_FUNCTIONS[method])
     return tuple(n for n, p in sig.parameters.items()
                  if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
                  and n not in DENSITY_RESERVED)
@@ -379,7 +334,7 @@ def _supply_section(t: Any, n: int) -> dict[str, Any]:
 
 
 def _synthesis_section(t: Any) -> Any:
-    cls = synthesis_settings_class()
+    cls = SynthesisSettings
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     tab = _table("synthesis", t, names)
     try:

@@ -703,9 +703,13 @@ def _settings(
     return dataclasses.replace(st, **overrides) if overrides else st
 
 
-def _ascent(st: SynthesisSettings, state: dict[str, Any], viol: Array,
-            fraction: float) -> Array:
-    """Step 5: the projected multiplier step (fixed, or scale-free with growth)."""
+def _ascent(st: SynthesisSettings, state: dict[str, Any], viol: Array, fraction: float,
+            global_max: Callable[[float], float] | None = None) -> Array:
+    """Step 5: the projected multiplier step (fixed, or scale-free with growth).
+
+    ``viol`` may be one rank's block of the field; ``global_max`` then reduces the block's
+    peak over all ranks (the PETSc backend), so every rank takes the same step.
+    """
     sigma: Array = state["sigma"]
     if st.step == "fixed":
         return np.maximum(0.0, sigma + st.alpha * viol)
@@ -713,7 +717,9 @@ def _ascent(st: SynthesisSettings, state: dict[str, Any], viol: Array,
     if prev is not None and fraction > 0.5 * prev:
         state["beta"] *= 2.0  # the mass in X_d did not halve: grow the step
     state["prev_fraction"] = fraction
-    peak = float(viol.max())
+    peak = float(np.max(viol, initial=-np.inf))
+    if global_max is not None:
+        peak = global_max(peak)
     if peak <= 0.0:
         return sigma
     step = state["beta"] * state["scale"] / peak

@@ -368,9 +368,11 @@ class _Judge:
         return np.asarray(self.goal(x), dtype=bool).reshape(x.shape[1])
 
 
-def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array], x0: Array,
-                dt: float, n_steps: int, grid: Grid | None, judge: _Judge,
-                clip: bool) -> RunSummary:
+def _closed_loop(
+    problem: SafeControlProblem, controller: Callable[[Array], Array], clip: bool
+) -> tuple[Callable[[Array], Array], Callable[[Array], Array]]:
+    """The controller (clipped to the input box when ``clip``) and the closed loop it makes,
+    both state-first over a batch of runs."""
     m = problem.u_lo.size
     lo, hi = problem.u_lo[:, None], problem.u_hi[:, None]
 
@@ -380,6 +382,14 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
 
     def f(x: Array) -> Array:
         return np.asarray(problem.dynamics(x, pol(x)), dtype=float)
+
+    return pol, f
+
+
+def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array], x0: Array,
+                dt: float, n_steps: int, grid: Grid | None, judge: _Judge,
+                clip: bool) -> RunSummary:
+    pol, f = _closed_loop(problem, controller, clip)
 
     N = x0.shape[1]
     x = _wrap(np.array(x0, dtype=float), grid)
@@ -652,15 +662,7 @@ def trajectories(
         xa = xa[:, None]
     n_steps = _steps(dt, horizon)
     every = max(1, n_steps // max(1, int(n_records)))
-    m = problem.u_lo.size
-    lo, hi = problem.u_lo[:, None], problem.u_hi[:, None]
-
-    def pol(x: Array) -> Array:
-        u = np.asarray(controller(x), dtype=float).reshape(m, x.shape[1])
-        return np.clip(u, lo, hi) if clip_input else u
-
-    def f(x: Array) -> Array:
-        return np.asarray(problem.dynamics(x, pol(x)), dtype=float)
+    pol, f = _closed_loop(problem, controller, clip_input)
 
     x = _wrap(xa, grid)
     ts, xs, us = [0.0], [x.copy()], [pol(x)]
@@ -674,7 +676,7 @@ def trajectories(
             ts.append(k * dt)
             xs.append(x.copy())
             ok = np.all(np.isfinite(x), axis=0)
-            u = np.full((m, x.shape[1]), np.nan)
+            u = np.full((problem.u_lo.size, x.shape[1]), np.nan)
             if ok.any():
                 u[:, ok] = pol(x[:, ok])
             us.append(u)

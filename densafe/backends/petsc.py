@@ -1056,6 +1056,7 @@ def synthesize_petsc(
     from densafe.policy import GridPolicy
     from densafe.synthesis import (
         SynthesisResult,
+        _ascent,
         _check_density_options,
         _checks,
         _message,
@@ -1217,7 +1218,7 @@ def synthesize_petsc(
                 break
             if state["k"] >= st.max_iter:
                 break
-            state["sigma"] = _ascent(lay, st, state, viol, fraction)
+            state["sigma"] = _ascent(st, state, viol, fraction, lay.max)
     finally:
         if bar is not None:
             bar.close()
@@ -1258,22 +1259,3 @@ class _DensView:
     def __init__(self, dens: Any, kde: bool) -> None:
         self.info = dens.info if kde else {}
         self.mass_check = dens.mass_check if kde else dens["mass_check"]
-
-
-def _ascent(lay: GridLayout, st: Any, state: dict[str, Any], viol: Array,
-            fraction: float) -> Array:
-    """Step 5 of :func:`densafe.synthesize` (its ``_ascent``) with the peak a global max."""
-    sigma: Array = state["sigma"]
-    if st.step == "fixed":
-        result: Array = np.maximum(0.0, sigma + st.alpha * viol)
-        return result
-    prev = state["prev_fraction"]
-    if prev is not None and fraction > 0.5 * prev:
-        state["beta"] *= 2.0
-    state["prev_fraction"] = fraction
-    peak = lay.max(float(np.max(viol, initial=-np.inf)))
-    if peak <= 0.0:
-        return sigma
-    step = state["beta"] * state["scale"] / peak
-    stepped: Array = np.maximum(0.0, sigma + step * viol)
-    return stepped
