@@ -14,7 +14,9 @@ method. One row per (grid, method), each in a fresh child process (clean peak RS
   over the solve phase (``VmHWM`` after minus ``VmRSS`` before), per node, which includes
   the Krylov vectors and every temporary.
 
-Methods: ``ilu0`` (BiCGSTAB + ILU(0) by Eisenstat's trick, the default), ``mg``
+Methods: ``compact`` (the default of ``solve_hjb``: :class:`densafe.hjb.compact.UpwindSystem`,
+``n + 2`` numbers a node, its ILU(0) set-up counted in ``asm s``), ``ilu0`` (the slot
+table :class:`StencilSystem` with BiCGSTAB + ILU(0) by Eisenstat's trick), ``mg``
 (BiCGSTAB right-preconditioned by an aggregation multigrid V-cycle with ILU(0)
 smoothing), ``mgW`` (W-cycle), ``pyamg-sa`` (pyamg smoothed aggregation for a
 non-symmetric matrix, as a BiCGSTAB preconditioner, set-up and solve both by pyamg).
@@ -35,7 +37,7 @@ from typing import Any
 
 DEFAULT_SIZES = ("49x14x18x12", "97x14x35x12", "97x28x35x24")
 BIG_SIZE = "145x42x52x36"
-METHODS = ("ilu0", "mg", "mgW", "pyamg-sa")
+METHODS = ("compact", "ilu0", "mg", "mgW", "pyamg-sa")
 SIGMA = 1e4
 RTOL = 1e-8
 
@@ -72,6 +74,7 @@ def _case(shape: tuple[int, ...], method: str, repeat: int) -> dict[str, Any]:
     import numpy as np
 
     from densafe.grid import Grid
+    from densafe.hjb.compact import UpwindSystem
     from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
     from densafe.hjb.operator import UpwindStencil
     from densafe.scenario import load_scenario
@@ -94,14 +97,17 @@ def _case(shape: tuple[int, ...], method: str, repeat: int) -> dict[str, Any]:
     if method == "pyamg-sa":
         settings = LinearSolverSettings(rtol=RTOL)
     else:
-        pre = "ilu0" if method == "ilu0" else "mg"
+        pre = "ilu0" if method in ("ilu0", "compact") else "mg"
         settings = LinearSolverSettings(rtol=RTOL, preconditioner=pre,
                                         mg_cycle="W" if method == "mgW" else "V")
 
     def run(grid: Grid, drift: Any, rhs: Any) -> tuple[float, float, int, float, float, int]:
         stencil = UpwindStencil(grid)
         t0 = time.perf_counter()
-        sysm = StencilSystem.from_drift(stencil, drift, problem.kappa)
+        if method == "compact":
+            sysm = UpwindSystem(stencil, drift, problem.kappa)
+        else:
+            sysm = StencilSystem.from_drift(stencil, drift, problem.kappa)
         t_asm = time.perf_counter() - t0
         if method == "pyamg-sa":
             import pyamg

@@ -87,15 +87,24 @@ def test_segway_model_is_stored_along_the_axes_it_varies_on(segway, shape):
     assert c.nbytes <= 8 * N + 8 * 4 * n1 * n2 * n3 + 1024
 
 
-BUDGET = 64  # bytes per node: solve_hjb's own arrays beyond the linear solver's peak
+# the written budget (densafe.hjb.solver and densafe.hjb.compact), Segway: n = 4, m = 1
+N_AXES, M_INPUTS = 4, 1
+PI_BUDGET = 24 + 16 * M_INPUTS  # pen, rhs, V, u, the compact model's full fields
+SYSTEM_BUDGET = 8 * N_AXES + 32  # H, diag, dinv, two sweep vectors
+KRYLOV_BUDGET = 7 * 8  # x, r, rhat, p, v, t and the transformed right-hand side
+TRANSIENT = 16  # reflected copies of b and x0 while the solve starts
 
 
-def test_solve_hjb_own_memory_is_linear_with_a_small_constant(segway):
+def test_solve_hjb_peak_memory_is_the_written_budget(segway):
+    """The whole cold solve (nested iteration, set-up, every policy iteration) peaks at
+    the linear solve, within the budget written down per array; on a grid big enough for
+    several slabs of the callables it is O(n) with that constant."""
     sc, pr = segway
     kw = dict(dynamics=pr.dynamics, cost=pr.cost, kappa=pr.kappa, u_lo=pr.u_lo, u_hi=pr.u_hi)
     small = _grid(sc, (9, 5, 6, 5))
     solve_hjb(small, sigma=1e4, danger=pr.danger_mask(small), **kw)  # compile
-    per_node = []
+    lin_budget = SYSTEM_BUDGET + KRYLOV_BUDGET + TRANSIENT
+    total_budget = PI_BUDGET + lin_budget
     for shape in SHAPES:
         grid = _grid(sc, shape)
         danger = pr.danger_mask(grid)
@@ -108,11 +117,11 @@ def test_solve_hjb_own_memory_is_linear_with_a_small_constant(segway):
         del x
         ev = _Evaluator(grid, pr.kappa, _settings_linear())
         _, lin = _peak(lambda ev=ev, f=drift, b=rhs: ev.solve(f, b, None))
-        per_node.append((peak - lin) / grid.size)
-        assert peak - lin <= BUDGET * grid.size + 4 * SLACK, (per_node[-1], "B/node")
-    # O(n): the per-node excess does not grow with the grid
-    assert per_node[1] <= per_node[0] + 8.0, per_node
-    print(f"solve_hjb's own peak beyond the linear solver's: {per_node} B/node")
+        assert lin <= lin_budget * grid.size + SLACK, (lin / grid.size, "B/node")
+        if grid.size > 4 * (1 << 14):  # several slabs (densafe.hjb.solver._SLAB_NODES)
+            assert peak <= total_budget * grid.size + 4 * SLACK, (peak / grid.size, "B/node")
+        print(f"{shape}: solve_hjb peak {peak / grid.size:.0f} B/node, linear solver "
+              f"{lin / grid.size:.0f} (budgets {total_budget}, {lin_budget})")
 
 
 def _settings_linear():

@@ -809,7 +809,9 @@ class CompactField:
             s *= cshape[k]
         delta = np.array([st[k] - sum((shape[j] - 1) * st[j] for j in range(k + 1, d))
                           for k in range(d)], dtype=np.int64)
-        return cls(np.ascontiguousarray(A.reshape(A.shape[0], -1)), delta)
+        data = A.reshape(A.shape[0], -1)
+        # a copy, not a view: a view of one slice would keep the full field alive
+        return cls(np.array(data, dtype=float, order="C", copy=True), delta)
 
     @property
     def nbytes(self) -> int:
@@ -836,19 +838,27 @@ class CompactModel:
     @classmethod
     def of(cls, model: AffineQuadraticModel) -> CompactModel:
         n, m, N = model.G.shape
-        shape = model.shape
-        a = CompactField.of(model.a, shape)
-        G = CompactField.of(model.G.reshape(n * m, N), shape)
-        g = CompactField.of(model.g, shape)
-        R = CompactField.of(model.R.reshape(m * m, N), shape)
+        return cls.of_fields(model.origin, model.a, model.G.reshape(n * m, N), model.g,
+                             model.R.reshape(m * m, N), model.shape)
+
+    @classmethod
+    def of_fields(cls, origin: Array, a: Array, G: Array, g: Array, R: Array,
+                  shape: tuple[int, ...]) -> CompactModel:
+        """From the model's fields, flattened as in :class:`AffineQuadraticModel`
+        (``G`` as ``(n m, N)``, ``R`` as ``(m^2, N)``)."""
+        m = int(g.shape[0])
+        a_ = CompactField.of(a, shape)
+        G_ = CompactField.of(G, shape)
+        g_ = CompactField.of(g, shape)
+        R_ = CompactField.of(R, shape)
         R_inv = None
         if m > 1:
             # the inverse of the compacted R equals the compacted inverse (inversion is
             # node by node), so invert the few distinct matrices only
-            Rc = R.data.reshape(m, m, -1)
+            Rc = R_.data.reshape(m, m, -1)
             inv = np.moveaxis(np.linalg.inv(np.moveaxis(Rc, -1, 0)), 0, -1)
-            R_inv = CompactField(np.ascontiguousarray(inv.reshape(m * m, -1)), R.delta)
-        return cls(model.origin, a, G, g, R, R_inv, shape)
+            R_inv = CompactField(np.ascontiguousarray(inv.reshape(m * m, -1)), R_.delta)
+        return cls(np.asarray(origin, dtype=float), a_, G_, g_, R_, R_inv, tuple(shape))
 
     @property
     def n_inputs(self) -> int:

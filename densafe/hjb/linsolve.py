@@ -60,18 +60,18 @@ array                          bytes/node             note
 ``dinv``, ``c`` (ILU(0))       16                     the pivots ``D~ = 1/dinv`` are not kept
 ``diagonal``                   0 (8 with Jacobi)      a copy made on first use only
 seam list ``W``                ~0                     boundary faces of periodic axes only
-BiCGSTAB vectors               ~``8 x 13`` [104]      transient: x, r, rhat, p, v, s, t, two
-                                                      sweep buffers, b^, the true residual
+BiCGSTAB vectors               ``8 x 9`` [72]         transient: x, r (s overwrites it),
+                                                      rhat, p, v, t, two sweep buffers, b^
 multigrid (``"mg"`` only)      ~``0.3 (S + ILU)``     coarse levels (<= 1/2 of the fine grid
                                                       each), two work vectors per level
 =============================  =====================  ======================================
 
-In all, about 152 B/node of tables [4-D] held while the solve runs (168 before the
-pivots and the diagonal copy went), plus about 100 B/node of transient Krylov vectors;
-measured peak RSS increase of one cold solve at 2.3M nodes: see the benchmark. What could
-go next: ``Lh``/``Uh``/``c`` in float32 (-40 B/node; the preconditioner need not be exact,
-the true-residual test keeps the answer honest), and ``c`` recomputed from ``S`` and
-``dinv`` on the fly (-8).
+In all, about 152 B/node of tables [4-D] held while the solve runs, plus the Krylov
+vectors. The upwind system of policy iteration is held instead in the compact form of
+:mod:`densafe.hjb.compact` (``8 n + 32`` B/node [64], no slot table; the same matrix, the
+same ILU(0), the same iterations), which implements :class:`SplitILU` directly; this
+module's slot table serves every other matrix (the adjoint's transpose, coarse multigrid
+levels, any :class:`StencilSystem` given by a user).
 
 **Periodic axes.** On a periodic axis the neighbours across the seam are not at the fixed
 slot offsets. Those couplings (only on the boundary faces of periodic axes) are held as a
@@ -105,6 +105,7 @@ import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numba
 import numpy as np
@@ -115,6 +116,7 @@ from numpy.typing import NDArray
 from densafe.hjb.operator import UpwindStencil, seam_index
 
 __all__ = [
+    "SplitILU",
     "LinearSolverError",
     "LinearSolverSettings",
     "LinearSolveInfo",
@@ -647,9 +649,14 @@ def _choose_reflection(S: Array, offs: NDArray[np.int64], n: int) -> tuple[bool,
     scoring half the set, 21 -> 20 on the Segway). Ties keep the earlier candidate, the
     natural order first.
     """
-    N, K = S.shape
-    step = max(1, N // _FILL_SAMPLES)
-    W = _fill_weights(S, offs, step)
+    step = max(1, S.shape[0] // _FILL_SAMPLES)
+    return _reflection_score(_fill_weights(S, offs, step), n)
+
+
+def _reflection_score(W: Array, n: int) -> tuple[bool, ...]:
+    """The reflection minimising the dropped-fill estimate of the weights ``W``
+    (:func:`_fill_weights`), ties to the earlier candidate (natural order first)."""
+    K = 2 * n + 1
     best: tuple[bool, ...] = (False,) * n
     best_score = np.inf
     for flips in itertools.product((False, True), repeat=n):
@@ -686,6 +693,67 @@ class _ILU0:
     def broke_down(self) -> bool:
         """A non-positive or non-finite pivot: not the ILU(0) of an M-matrix."""
         return not (bool(np.all(self.dinv > 0)) and bool(np.all(np.isfinite(self.dinv))))
+
+
+class SplitILU(Protocol):
+    """ILU(0) ``M = (D~ + L) D~^{-1} (D~ + U)`` of a system in a reflected node order, as
+    Eisenstat's trick uses it. Every vector is in that order (``flips``).
+
+    Implemented by the slot-table factors here (:class:`_TableILU`) and by the compact
+    upwind system (:class:`densafe.hjb.compact.UpwindSystem`).
+    """
+
+    flips: tuple[bool, ...]
+
+    def lower(self, b: Array, out: Array) -> Array:
+        """``out = (I + Lh)^{-1} D~^{-1} b``: the transformed right-hand side."""
+
+    def upper(self, y: Array, out: Array) -> Array:
+        """``out = (I + Uh)^{-1} y``: back to the unknown."""
+
+    def upper_times(self, x: Array, out: Array) -> Array:
+        """``out = (I + Uh) x``: a warm start, transformed."""
+
+    def apply(self, v: Array, out: Array) -> Array:
+        """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` (two sweeps)."""
+
+    def true_norm2(self, r: Array) -> float:
+        """``||D~ (I + Lh) r||^2``: the squared true residual of a transformed residual."""
+
+
+class _TableILU:
+    """:class:`SplitILU` of the slot-table factors :class:`_ILU0`."""
+
+    def __init__(self, ilu: _ILU0) -> None:
+        self.ilu = ilu
+        self.flips = ilu.flips
+        n = ilu.dinv.shape[0]
+        self._t = np.empty(n)
+        self._y = np.empty(n)
+
+    def lower(self, b: Array, out: Array) -> Array:
+        r: Array = _unit_lower(self.ilu.Lh, self.ilu.strides, b * self.ilu.dinv, out)
+        return r
+
+    def upper(self, y: Array, out: Array) -> Array:
+        r: Array = _unit_upper(self.ilu.Uh, self.ilu.strides, y, out)
+        return r
+
+    def upper_times(self, x: Array, out: Array) -> Array:
+        r: Array = _unit_upper_times(self.ilu.Uh, self.ilu.strides, x, out)
+        return r
+
+    def apply(self, v: Array, out: Array) -> Array:
+        f = self.ilu
+        if f.seam_rows.size:
+            r: Array = _eisenstat_seam(f.Lh, f.Uh, f.strides, f.c, f.seam_rows, f.seam_cols,
+                                       f.seam_vals, v, self._t, self._y, out)
+        else:
+            r = _eisenstat(f.Lh, f.Uh, f.strides, f.c, v, self._t, self._y, out)
+        return r
+
+    def true_norm2(self, r: Array) -> float:
+        return float(_true_norm2(self.ilu.Lh, self.ilu.strides, self.ilu.dinv, r))
 
 
 class StencilSystem:
@@ -748,7 +816,7 @@ class StencilSystem:
 
     def _init(
         self,
-        S: Array,
+        S: Array | None,
         shape: tuple[int, ...],
         periodic: tuple[bool, ...],
         rows: NDArray[np.int64],
@@ -756,7 +824,7 @@ class StencilSystem:
         cols: NDArray[np.int64],
         vals: Array,
     ) -> None:
-        self.S = np.ascontiguousarray(S, dtype=float)
+        self._S: Array | None = None if S is None else np.ascontiguousarray(S, dtype=float)
         self.shape = shape
         self.nd = len(shape)
         self.periodic = periodic
@@ -801,6 +869,12 @@ class StencilSystem:
         else:
             vals = np.zeros(0)
         return cls._from_parts(S, g.shape, g.periodic, rows, slots, cols, vals)
+
+    @property
+    def S(self) -> Array:
+        """``(N, 2n+1)`` the in-range slot table (seam slots zero)."""
+        assert self._S is not None
+        return self._S
 
     @property
     def size(self) -> int:
@@ -856,6 +930,11 @@ class StencilSystem:
             _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, -1.0)
         result: Array = out
         return result
+
+    def residual_norm(self, x: Array, b: Array) -> float:
+        """``||b - M @ x||`` (2-norm)."""
+        r = self.residual(x, b)
+        return float(np.sqrt(_dot(r, r)))
 
     def to_csr(self) -> sp.csr_matrix:
         """The matrix in CSR form (seam entries included; zero off-diagonals dropped)."""
@@ -925,6 +1004,13 @@ class StencilSystem:
         wr, wc = np.ascontiguousarray(wr[order]), np.ascontiguousarray(wc[order])
         wv = np.ascontiguousarray(self.seam_vals[order] * dinv[wr])
         self._ilu[ordering] = _ILU0(flips, strides, dinv, c, Lh, Uh, wr, wc, wv)
+
+    def split_ilu(self, ordering: str = "auto") -> SplitILU | None:
+        """ILU(0) in ``ordering``, ready for Eisenstat's trick (built once); ``None`` when
+        it broke down (a non-positive pivot: not an M-matrix)."""
+        self.setup("ilu0", ordering)
+        ilu = self._ilu[ordering]
+        return None if ilu.broke_down else _TableILU(ilu)
 
 
 def _stencil_to_csr(
@@ -1341,30 +1427,33 @@ def solve_linear(
     method = f"bicgstab+{pre}"
     ilu = None
     if pre == "ilu0":
-        system.setup("ilu0", st.ordering)
-        ilu = system._ilu[st.ordering]
-        if ilu.broke_down:  # not an M-matrix: ILU(0) broke down
-            ilu, method = None, "bicgstab+jacobi (ilu0 breakdown)"
+        ilu = system.split_ilu(st.ordering)
+        if ilu is None:  # not an M-matrix: ILU(0) broke down
+            method = "bicgstab+jacobi (ilu0 breakdown)"
     if ilu is None and pre != "mg":
         d = system.diagonal
         if not np.all(d != 0.0):
             raise ValueError("`system` has a zero diagonal entry: Jacobi cannot scale it")
     t1 = time.perf_counter()
     if x0 is not None:
-        res0 = rel(system.residual(x0, b))
+        res0 = system.residual_norm(x0, b) / bnorm if bnorm > 0 else 0.0
         if res0 <= tol:  # already converged: keep the warm start exactly
             t2 = time.perf_counter()
             return x0.copy(), info(method, 0, res0, t1 - t0, t2 - t1, [res0])
     if pre == "mg":
         mg = system.multigrid(st)
         t1 = time.perf_counter()
-        x, its, hist = _solve_right(system, mg.apply, b, x0, tol, st.maxiter, st.divtol, method)
+        x, its, hist, true = _solve_right(system, mg.apply, b, x0, tol, st.maxiter,
+                                          st.divtol, method)
     elif ilu is not None:
-        x, its, hist = _solve_eisenstat(system, ilu, b, x0, tol, st.maxiter, st.divtol, method)
+        x, its, hist, true = _solve_eisenstat(system, ilu, b, x0, tol, st.maxiter,
+                                              st.divtol, method)
     else:
-        x, its, hist = _solve_jacobi(system, b, x0, tol, st.maxiter, st.divtol, method)
+        x, its, hist, true = _solve_jacobi(system, b, x0, tol, st.maxiter, st.divtol, method)
     t2 = time.perf_counter()
-    res = rel(system.residual(x, b))
+    # each solver ends on a true residual of its x; recomputed only where it did not
+    res = true if true is not None else (system.residual_norm(x, b) / bnorm if bnorm > 0
+                                         else 0.0)
     if not np.isfinite(res):
         raise LinearSolverError(method, its, res, "non-finite solution")
     return x, info(method, its, res, t1 - t0, t2 - t1, hist)
@@ -1379,7 +1468,7 @@ def _solve_right(
     maxiter: int,
     divtol: float,
     name: str,
-) -> tuple[Array, int, list[float]]:
+) -> tuple[Array, int, list[float], float | None]:
     """BiCGSTAB on the right-preconditioned ``A M^{-1} y = r0``, ``x = x0 + M^{-1} y``.
 
     Its residual is the true one in exact arithmetic; the true residual is checked at the
@@ -1388,7 +1477,7 @@ def _solve_right(
     """
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
-        return np.zeros_like(b), 0, [0.0]
+        return np.zeros_like(b), 0, [0.0], 0.0
     z = np.empty_like(b)
     seam = system.has_seam
     wr, wc, wv = system.seam_rows, system.seam_cols, system.seam_vals
@@ -1417,7 +1506,7 @@ def _solve_right(
         true = float(np.sqrt(_dot(r, r))) / bnorm
         if not np.isfinite(true):
             raise LinearSolverError(name, its_total, true, "non-finite true residual")
-    return x, its_total, hist
+    return x, its_total, hist, float(np.sqrt(_dot(r, r))) / bnorm  # r is x's residual
 
 
 def _solve_jacobi(
@@ -1428,7 +1517,7 @@ def _solve_jacobi(
     maxiter: int,
     divtol: float,
     name: str,
-) -> tuple[Array, int, list[float]]:
+) -> tuple[Array, int, list[float], float | None]:
     """BiCGSTAB on ``A D^{-1} y = b``, ``x = D^{-1} y``.
 
     Its residual is the true one in exact arithmetic; the recurrence drifts from it in
@@ -1449,10 +1538,11 @@ def _solve_jacobi(
 
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
-        return np.zeros_like(b), 0, [0.0]
+        return np.zeros_like(b), 0, [0.0], 0.0
     y = None if x0 is None else x0 * d
     target = rtol
     its_total = 0
+    true: float | None = None
     hist: list[float] = []
     x = np.zeros_like(b)
     for _ in range(8):
@@ -1468,19 +1558,19 @@ def _solve_jacobi(
         if true <= rtol or its_total >= maxiter:
             break
         target *= 0.5 * rtol / true  # the recurrence drifted from the true residual
-    return x, its_total, hist
+    return x, its_total, hist, true
 
 
 def _solve_eisenstat(
     system: StencilSystem,
-    ilu: _ILU0,
+    ilu: SplitILU,
     b: Array,
     x0: Array | None,
     rtol: float,
     maxiter: int,
     divtol: float,
     name: str,
-) -> tuple[Array, int, list[float]]:
+) -> tuple[Array, int, list[float], float | None]:
     """BiCGSTAB on the split ILU(0)-preconditioned system, applied by Eisenstat's trick.
 
     In the reflected order, solves ``(I+Lh)^{-1} D~^{-1} A (I+Uh)^{-1} y =
@@ -1489,53 +1579,38 @@ def _solve_eisenstat(
     iteration resumed with a tighter target until ``||b - A x|| <= rtol ||b||``.
     """
     shape, flips = system.shape, ilu.flips
-    Lh, Uh, strides, c = ilu.Lh, ilu.Uh, ilu.strides, ilu.c
-    t = np.empty_like(b)
-    yb = np.empty_like(b)
-    if ilu.seam_rows.size:
-        wr, wc, wv = ilu.seam_rows, ilu.seam_cols, ilu.seam_vals
-
-        def op(v: Array, out: Array) -> Array:
-            result: Array = _eisenstat_seam(
-                Lh, Uh, strides, c, wr, wc, wv, v, t, yb, out)
-            return result
-    else:
-
-        def op(v: Array, out: Array) -> Array:
-            result: Array = _eisenstat(Lh, Uh, strides, c, v, t, yb, out)
-            return result
-
     bnorm = float(np.sqrt(_dot(b, b)))
     if bnorm == 0.0:
-        return np.zeros_like(b), 0, [0.0]
-    bp = _reflect_vector(b, shape, flips)
-    bhat = _unit_lower(Lh, strides, bp * ilu.dinv, np.empty_like(b))
+        return np.zeros_like(b), 0, [0.0], 0.0
+    bhat = ilu.lower(_reflect_vector(b, shape, flips), np.empty_like(b))
     y = None
     if x0 is not None:
-        y = _unit_upper_times(Uh, strides, _reflect_vector(x0, shape, flips), np.empty_like(b))
-    dinv = ilu.dinv
+        y = ilu.upper_times(_reflect_vector(x0, shape, flips), np.empty_like(b))
 
     def true_norm(r: Array) -> float:
-        return float(np.sqrt(_true_norm2(Lh, strides, dinv, r))) / bnorm
+        return float(np.sqrt(ilu.true_norm2(r))) / bnorm
 
     target = rtol
     its_total = 0
+    true: float | None = None
     hist: list[float] = []
-    x = np.zeros_like(b)
+    x: Array | None = None
     for _ in range(8):
-        y, its, h = _bicgstab(op, bhat, y, target, maxiter - its_total, true_norm,
-                              divtol=divtol, name=name, its_before=its_total)
+        x = None  # not alive beside the Krylov vectors
+        y, its, h = _bicgstab(ilu.apply, bhat, y, target, maxiter - its_total, true_norm,
+                              divtol=divtol, name=name, its_before=its_total,
+                              overwrite_x0=True)
         its_total += its
         hist.extend(h)
-        x = _reflect_vector(_unit_upper(Uh, strides, y, np.empty_like(y)), shape, flips)
-        r = system.residual(x, b)
-        true = float(np.sqrt(_dot(r, r))) / bnorm
+        x = _reflect_vector(ilu.upper(y, np.empty_like(y)), shape, flips)
+        true = system.residual_norm(x, b) / bnorm
         if not np.isfinite(true):
             raise LinearSolverError(name, its_total, true, "non-finite true residual")
         if true <= rtol or its_total >= maxiter:
             break
         target *= 0.5 * rtol / true  # the recurrence drifted from the true residual
-    return x, its_total, hist
+    assert x is not None
+    return x, its_total, hist, true
 
 
 def _bicgstab(
@@ -1549,6 +1624,7 @@ def _bicgstab(
     divtol: float = 1e10,
     name: str = "bicgstab",
     its_before: int = 0,
+    overwrite_x0: bool = False,
 ) -> tuple[Array, int, list[float]]:
     """Unpreconditioned BiCGSTAB (van der Vorst 1992) on ``op(x) = b``.
 
@@ -1558,6 +1634,10 @@ def _bicgstab(
     only where the ratio of the two norms last seen predicts convergence. Vector work runs
     in small fused numba kernels (five passes per iteration): BLAS threads that spin
     between calls starve the main thread on a busy two-core machine.
+
+    Six vectors of ``b``'s size: ``x, r, rhat, p, v, t`` (``s = r - alpha v`` overwrites
+    ``r``, whose old value is not needed again); with ``overwrite_x0`` the iterate is
+    ``x0`` itself, not a copy.
 
     Raises :class:`LinearSolverError` (naming ``name``) when a residual is non-finite or
     exceeds ``divtol * max(1, initial relative residual)``.
@@ -1570,7 +1650,7 @@ def _bicgstab(
         x = np.zeros_like(b)
         r = b.copy()
     else:
-        x = np.array(x0, dtype=float)
+        x = x0 if overwrite_x0 and x0.dtype == np.float64 else np.array(x0, dtype=float)
         r = b - op(x, v)
     rr = _dot(r, r)
     hist = [float(np.sqrt(rr)) / bnorm]
@@ -1605,14 +1685,14 @@ def _bicgstab(
     rho = alpha = omega = 1.0
     v[:] = 0.0
     p = np.zeros_like(b)
-    s = np.empty_like(b)
+    s = r  # s = r - alpha v replaces r (see the docstring)
     tv = np.empty_like(b)
     its = 0
     while its < maxiter:
         its += 1
         if rho_new == 0.0:  # breakdown: restart from the current iterate
-            r = b - op(x, v)
-            rhat = r.copy()
+            np.subtract(b, op(x, v), out=r)
+            rhat[:] = r
             rho_new = _dot(rhat, r)
             check(float(np.sqrt(rho_new)) / bnorm, its)
             p[:] = 0.0

@@ -14,31 +14,37 @@ plain callables), else a lattice search refined by golden-section search.
 Memory budget
 -------------
 Bytes per grid node (``N`` nodes, ``n`` state axes, ``m`` inputs; float64 unless said),
-what :func:`solve_hjb` itself holds while a linear solve runs (the peak phase):
+what :func:`solve_hjb` holds while a linear solve runs, which is the peak phase:
 
-=====================  ==========  ==================================================
-array                  B/node      notes
-=====================  ==========  ==================================================
-``pen``                8           ``sigma 1_Xd`` (:func:`penalty_field`)
-``rhs``                8           ``C_u + sigma 1_Xd``, one buffer refilled per policy
-``V``                  8           the previous value (warm start); the solver's result
-                                   is the linear solver's
-``u``                  ``8 m``     the present policy
-exact model            ``~8 m``    :class:`~densafe.hjb.improve.CompactModel`: each
-                                   coefficient only along the axes it varies on (Segway:
-                                   ``g`` full, ``a`` without ``s``, ``G`` theta only, ``R``
-                                   one number); ``c_0`` is not kept
-=====================  ==========  ==================================================
+=====================  ============  ================================================
+array                  B/node        notes
+=====================  ============  ================================================
+``pen``                8             ``sigma 1_Xd`` (:func:`penalty_field`)
+``rhs``                8             ``C_u + sigma 1_Xd``, one buffer refilled per policy
+``V``                  8             the previous value (warm start)
+``u``                  ``8 m``       the present policy
+exact model            ``~8 m``      :class:`~densafe.hjb.improve.CompactModel`: each
+                                     coefficient only along the axes it varies on (Segway:
+                                     ``g`` full, ``a`` without ``s``, ``G`` theta only,
+                                     ``R`` one number); ``c_0`` is not kept
+system                 ``8 n + 32``  :class:`~densafe.hjb.compact.UpwindSystem`: signed
+                                     couplings ``H`` (``8 n``), diagonal, ILU(0) pivots,
+                                     two sweep vectors
+Krylov vectors         56            BiCGSTAB's ``x, r, rhat, p, v, t`` and the
+                                     transformed right-hand side
+=====================  ============  ================================================
 
-About ``24 + 16 m`` B/node in all (measured 57 on the Segway, m = 1:
-``tests/test_scaling_memory.py``). Transient, and never alive together with the linear
-solver's tables: the node coordinates ``x`` (``8 n``), the drift ``F(x, u)`` (``8 n``,
-dropped once assembled) and whatever the callables allocate, per policy; ``u_new``
+In all ``24 + 16 m + 8 n + 88`` B/node [Segway, n = 4, m = 1: 176; measured by
+tracemalloc 170 at 148k nodes, ``tests/test_scaling_memory.py``], plus reflected copies
+of ``b`` and ``V`` while a solve starts. Never alive together with the linear solver: the
+drift ``F(x, u)`` (``8 n``, dropped once the system is built from it), the set-up of the
+exact model (its full-grid fields ``8 (n + nm + m + m^2)``, compacted at once), ``u_new``
 (``8 m``) in the improvement, which takes the differences of ``V`` node by node in one
-compiled loop (no ``(n, N)`` arrays, :func:`~densafe.hjb.improve.improve_compact`); the
-full model once at set-up (``AffineQuadraticModel``, about ``8 (2n + nm + m + m^2 + 2)``).
-The linear solver's own tables (stencil table ``8 (2n+1)``, its ``valid`` mask
-``2n+1`` bytes, ILU(0) factors, Krylov vectors) are listed in :mod:`densafe.hjb.linsolve`.
+compiled loop (:func:`~densafe.hjb.improve.improve_compact`). Typed callables
+(:class:`~densafe.problem.ControlAffine`, :class:`~densafe.problem.QuadraticCost`) are
+evaluated in slabs of about 16k nodes along the first axis, so neither the node
+coordinates nor the callables' temporaries ever exist for the whole grid; plain callables
+are promised the grid's shape and get it whole (their temporaries then add to the peak).
 
 References
 ----------
@@ -60,6 +66,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
+from densafe.hjb.compact import UpwindSystem
 from densafe.hjb.improve import (
     AffineQuadraticModel,
     CompactModel,
@@ -318,23 +325,97 @@ def _check_kappa(kappa: float) -> float:
 
 
 def _eval_fields(
-    grid: Grid, x: Array, dynamics: Dynamics, cost: Cost, u: Array
+    grid: Grid, x: Array, dynamics: Dynamics, cost: Cost, u: Array, start: int = 0
 ) -> tuple[Array, Array]:
+    """``F(x, u)`` and ``C(x, u)`` on a batch of nodes, checked; ``start`` is the batch's
+    first index along axis 0 (for the node named in an error)."""
+    batch = x.shape[1:]
+
+    def node(flat: int) -> tuple[int, ...]:
+        idx = np.unravel_index(flat, batch)
+        return (int(idx[0]) + start,) + tuple(int(i) for i in idx[1:])
+
     f = np.asarray(dynamics(x, u), dtype=float)
     if f.shape != x.shape:
         raise ValueError(
             f"`dynamics(x, u)` must return an array shaped like x {x.shape}, got {f.shape}"
         )
     if not np.all(np.isfinite(f)):
-        bad = np.unravel_index(int(np.argmax(~np.isfinite(f).all(axis=0))), grid.shape)
+        bad = node(int(np.argmax(~np.isfinite(f).all(axis=0))))
         raise ValueError(f"`dynamics` returned a non-finite value at grid node {bad}")
     c = np.asarray(cost(x, u), dtype=float)
-    if c.shape != grid.shape:
-        raise ValueError(f"`cost(x, u)` must return an array of shape {grid.shape}, got {c.shape}")
+    if c.shape != batch:
+        raise ValueError(f"`cost(x, u)` must return an array of shape {batch}, got {c.shape}")
     if not np.all(np.isfinite(c)):
-        bad = np.unravel_index(int(np.argmax(~np.isfinite(c))), grid.shape)
+        bad = node(int(np.argmax(~np.isfinite(c))))
         raise ValueError(f"`cost` returned a non-finite value at grid node {bad}")
     return f, c
+
+
+_SLAB_NODES = 1 << 14  # nodes per batch when typed callables are evaluated in slabs
+
+
+def _pointwise(dynamics: Dynamics, cost: Cost) -> bool:
+    """Typed dynamics and cost take any batch of nodes ``(n, *b)``; plain callables are
+    promised the grid's shape, so they get the whole grid at once."""
+    return isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
+
+
+def _slabs(grid: Grid, pointwise: bool) -> list[slice]:
+    """Slices of axis 0 holding about :data:`_SLAB_NODES` nodes each (one slice, the whole
+    grid, for callables that are not pointwise)."""
+    n0 = grid.shape[0]
+    if not pointwise:
+        return [slice(0, n0)]
+    step = max(1, _SLAB_NODES // max(1, grid.size // n0))
+    return [slice(i, min(i + step, n0)) for i in range(0, n0, step)]
+
+
+def _slab_points(grid: Grid, sl: slice) -> Array:
+    """Node coordinates of the slab ``sl`` of axis 0, ``(n, len, *shape[1:])``."""
+    axes = grid.axes
+    return np.stack(np.meshgrid(axes[0][sl], *axes[1:], indexing="ij"), axis=0)
+
+
+def _closed_loop(
+    grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array
+) -> Array:
+    """Drift ``F(x, u)`` (returned, ``(n, *grid.shape)``) and ``C(x, u) + sigma 1_Xd``
+    (written into ``rhs``). Typed callables run slab by slab, so their temporaries and the
+    node coordinates never take more than a slab's memory."""
+    f = np.empty((grid.ndim,) + grid.shape)
+    for sl in _slabs(grid, _pointwise(dynamics, cost)):
+        fs, cs = _eval_fields(grid, _slab_points(grid, sl), dynamics, cost,
+                              np.ascontiguousarray(u[:, sl]), sl.start)
+        f[:, sl] = fs
+        np.add(cs, pen[sl], out=rhs[sl])
+    return f
+
+
+def _typed_model(grid: Grid, dynamics: ControlAffine, cost: QuadraticCost, lo: Array,
+                 hi: Array) -> CompactModel:
+    """The compact exact model of typed callables, built slab by slab: the full-grid
+    coefficients ``a, G, g, R`` (``8 (n + nm + m + m^2)`` B/node) exist once, never the
+    constant term ``c_0`` (the step does not need it), the coordinates or the callables'
+    temporaries."""
+    n, N = grid.ndim, grid.size
+    m = lo.size
+    a = np.empty((n,) + grid.shape)
+    G = np.empty((n * m,) + grid.shape)
+    g = np.empty((m,) + grid.shape)
+    R = np.empty((m * m,) + grid.shape)
+    origin = None
+    for sl in _slabs(grid, True):
+        mod = AffineQuadraticModel.from_typed(_slab_points(grid, sl), dynamics, cost, lo, hi)
+        b = mod.shape
+        a[:, sl] = mod.a.reshape((n,) + b)
+        G[:, sl] = mod.G.reshape((n * m,) + b)
+        g[:, sl] = mod.g.reshape((m,) + b)
+        R[:, sl] = mod.R.reshape((m * m,) + b)
+        origin = mod.origin
+    assert origin is not None
+    return CompactModel.of_fields(origin, a.reshape(n, N), G.reshape(n * m, N),
+                                  g.reshape(m, N), R.reshape(m * m, N), grid.shape)
 
 
 class _Evaluator:
@@ -347,7 +428,7 @@ class _Evaluator:
         self.stencil = UpwindStencil(grid)
 
     def system(self, drift: Array) -> StencilSystem:
-        return StencilSystem.from_drift(self.stencil, drift, self.kappa)
+        return UpwindSystem(self.stencil, drift, self.kappa, self.linear.ordering)
 
     def assemble(self, drift: Array) -> tuple[StencilSystem, float]:
         """The system of ``drift`` and the seconds it took (the caller may drop ``drift``)."""
@@ -412,18 +493,6 @@ def _max_scaled_change(a, b, span):  # type: ignore[no-untyped-def]
 def _flat(a: Array, rows: int | None = None) -> Array:
     a = np.ascontiguousarray(a, dtype=float)
     return a.reshape(-1) if rows is None else a.reshape(rows, -1)
-
-
-def _closed_loop(
-    grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array
-) -> Array:
-    """Drift ``F(x, u)`` (returned, ``(n, *grid.shape)``) and ``C(x, u) + sigma 1_Xd``
-    (written into ``rhs``), from node coordinates made for the call and dropped after."""
-    x = grid.points()
-    f, c = _eval_fields(grid, x, dynamics, cost, u)
-    del x
-    np.add(c, pen, out=rhs)
-    return f
 
 
 def evaluate_policy(
@@ -495,9 +564,10 @@ class _Improver:
 class _ExactImprover(_Improver):
     """The exact affine-quadratic step, fused with the differences of V (compact model)."""
 
-    def __init__(self, grid: Grid, model: AffineQuadraticModel, lo: Array, hi: Array,
-                 name: str, detail: str) -> None:
-        self.model = CompactModel.of(model)  # the full model is dropped by the caller
+    def __init__(self, grid: Grid, model: AffineQuadraticModel | CompactModel, lo: Array,
+                 hi: Array, name: str, detail: str) -> None:
+        # the full model is dropped by the caller
+        self.model = model if isinstance(model, CompactModel) else CompactModel.of(model)
         self.walk = GridWalk.of(grid)
         self.lo, self.hi = lo, hi
         self.name, self.detail, self.resolution = name, detail, 0.0
@@ -544,13 +614,11 @@ def _choose_improver(
         raise ValueError(f"`cost.R` is {cost.n_inputs}x{cost.n_inputs} but the box has {m} inputs")
     why = "improvement='search' requested"
     if st.improvement != "search":
-        x = grid.points()
         if typed:
             assert isinstance(dynamics, ControlAffine) and isinstance(cost, QuadraticCost)
-            model = AffineQuadraticModel.from_typed(x, dynamics, cost, lo, hi)
-            del x
-            return _ExactImprover(grid, model, lo, hi, "typed-exact",
-                                  "ControlAffine dynamics and a QuadraticCost")
+            return _ExactImprover(grid, _typed_model(grid, dynamics, cost, lo, hi), lo, hi,
+                                  "typed-exact", "ControlAffine dynamics and a QuadraticCost")
+        x = grid.points()
         probe = probe_affine_quadratic(x, dynamics, cost, lo, hi, rtol=st.probe_rtol,
                                        samples=st.probe_samples)
         del x
@@ -670,9 +738,9 @@ def solve_hjb(
     # validate the callables' shapes and values once, before any minimization or solve
     probe = np.broadcast_to(np.clip(0.0, lo, hi).reshape((m,) + (1,) * grid.ndim),
                             (m,) + grid.shape)
-    x = grid.points()
-    _eval_fields(grid, x, dynamics, cost, np.ascontiguousarray(probe))
-    del x
+    for sl in _slabs(grid, _pointwise(dynamics, cost)):
+        _eval_fields(grid, _slab_points(grid, sl), dynamics, cost,
+                     np.ascontiguousarray(probe[:, sl]), sl.start)
     levels: list[dict[str, Any]] = []
     t_coarse = 0.0
     coarse = _coarser(grid) if (st.multilevel and V is None and u_init is None
@@ -700,6 +768,7 @@ def solve_hjb(
     if u_init is not None:
         bshape = (m,) + (1,) * grid.ndim
         u = np.clip(u_init, lo.reshape(bshape), hi.reshape(bshape))
+        del u_init
     else:
         t0 = time.perf_counter()
         u = improver.improve(np.zeros(grid.shape) if V is None else V, None)

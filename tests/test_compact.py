@@ -1,0 +1,124 @@
+"""The compact upwind system (densafe.hjb.compact) against the slot-table system.
+
+The compact tables must describe the same matrix, entry by entry, as
+``StencilSystem.from_drift`` (bounded, periodic and mixed grids), choose the same node
+reflection and the same ILU(0) pivots, and solve to the same answer as a dense solve
+without ever building the slot table.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from densafe.grid import Grid
+from densafe.hjb.compact import UpwindSystem
+from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
+from densafe.hjb.operator import UpwindStencil, system_matrix
+
+CASES = [
+    ((7,), (False,)),
+    ((9,), (True,)),
+    ((6, 5), (False, False)),
+    ((6, 7), (False, True)),
+    ((5, 4, 6), (True, False, True)),
+    ((4, 5, 3, 6), (False, False, False, True)),
+    ((8, 6, 5, 4), (False, False, False, False)),
+]
+
+
+def _case(shape, periodic, seed):
+    rng = np.random.default_rng(seed)
+    n = len(shape)
+    grid = Grid([-1.0] * n, [1.0 + 0.5 * k for k in range(n)], shape, periodic=list(periodic))
+    f = rng.normal(size=(n,) + shape) * rng.uniform(0.1, 3.0, size=(n,) + (1,) * n)
+    f[rng.random(f.shape) < 0.1] = 0.0  # some nodes with no coupling on an axis
+    return grid, f
+
+
+@pytest.mark.parametrize("shape, periodic", CASES)
+def test_same_matrix_reflection_and_pivots_as_the_slot_table(shape, periodic):
+    grid, f = _case(shape, periodic, 0)
+    st = UpwindStencil(grid)
+    ref = StencilSystem.from_drift(st, f, 0.3)
+    ref.setup("ilu0", "auto")
+    comp = UpwindSystem(st, f, 0.3)
+    assert comp.flips == ref._ilu["auto"].flips
+    np.testing.assert_array_equal(comp.dinv, ref._ilu["auto"].dinv)
+    np.testing.assert_array_equal(comp.seam_rows, ref.seam_rows)
+    np.testing.assert_array_equal(comp.seam_vals, ref.seam_vals)
+    assert comp._S is None
+    np.testing.assert_array_equal(comp.S, ref.S)  # the slot table, rebuilt on demand
+    dense = system_matrix(grid, f, 0.3).toarray()
+    x = np.random.default_rng(1).normal(size=grid.size)
+    b = np.random.default_rng(2).normal(size=grid.size)
+    fresh = UpwindSystem(st, f, 0.3)  # residual and product from the compact tables
+    np.testing.assert_allclose(fresh.matvec(x), dense @ x, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(fresh.residual(x, b), b - dense @ x, rtol=1e-13, atol=1e-12)
+    assert fresh._S is None
+
+
+@pytest.mark.parametrize("shape, periodic", CASES)
+@pytest.mark.parametrize("ordering", ["auto", "natural"])
+def test_solves_without_the_slot_table(shape, periodic, ordering):
+    grid, f = _case(shape, periodic, 3)
+    st = UpwindStencil(grid)
+    settings = LinearSolverSettings(rtol=1e-12, ordering=ordering)
+    b = np.random.default_rng(4).normal(size=grid.size)
+    exact = np.linalg.solve(system_matrix(grid, f, 0.3).toarray(), b)
+    x_ref, info_ref = solve_linear(StencilSystem.from_drift(st, f, 0.3), b, settings=settings)
+    comp = UpwindSystem(st, f, 0.3, ordering=ordering)
+    x, info = solve_linear(comp, b, settings=settings)
+    assert info.converged and info.method == "bicgstab+ilu0"
+    assert comp._S is None  # the solve never built the (N, 2n+1) table
+    assert np.max(np.abs(x - exact)) <= 1e-9 * np.max(np.abs(exact))
+    # the same factorization: the same Krylov iterations, give or take rounding
+    assert abs(info.iterations - info_ref.iterations) <= 1, (info.iterations,
+                                                              info_ref.iterations)
+    # a warm start from a perturbed solution converges to the same answer
+    x0 = exact + 1e-3 * np.random.default_rng(5).normal(size=grid.size)
+    xw, infow = solve_linear(comp, b, x0=x0, settings=settings)
+    assert infow.converged and np.max(np.abs(xw - exact)) <= 1e-9 * np.max(np.abs(exact))
+    assert np.max(np.abs(x_ref - x)) <= 1e-9 * np.max(np.abs(exact))
+
+
+@pytest.mark.parametrize("settings", [
+    LinearSolverSettings(preconditioner="jacobi", rtol=1e-11),
+    LinearSolverSettings(preconditioner="mg", rtol=1e-11),
+    LinearSolverSettings(method="direct"),
+])
+def test_other_solvers_use_the_rebuilt_table(settings):
+    grid, f = _case((12, 9, 7), (False, True, False), 6)
+    comp = UpwindSystem(UpwindStencil(grid), f, 0.5)
+    b = np.random.default_rng(7).normal(size=grid.size)
+    exact = np.linalg.solve(system_matrix(grid, f, 0.5).toarray(), b)
+    x, info = solve_linear(comp, b, settings=settings)
+    assert info.converged
+    assert np.max(np.abs(x - exact)) <= 1e-8 * np.max(np.abs(exact))
+
+
+def test_compact_tables_are_the_written_budget():
+    grid, f = _case((20, 18, 16, 14), (False, False, True, False), 8)
+    comp = UpwindSystem(UpwindStencil(grid), f, 0.2)
+    solve_linear(comp, np.ones(grid.size))
+    nb = comp.nbytes()
+    assert "S" not in nb
+    seam = nb.pop("seam")
+    n = grid.ndim
+    assert sum(nb.values()) == (8 * n + 32) * grid.size  # H, diag, dinv, t, y
+    assert seam <= 64 * 2 * (grid.size // grid.shape[2])  # boundary faces only
+
+
+def test_refuses_a_bad_drift_or_ordering():
+    grid, f = _case((5, 4), (False, False), 9)
+    st = UpwindStencil(grid)
+    with pytest.raises(ValueError, match="drift"):
+        UpwindSystem(st, f[:, :3], 0.2)
+    with pytest.raises(ValueError, match="ordering"):
+        UpwindSystem(st, f, 0.2, ordering="random")
+    bad = f.copy()
+    bad[0, 1, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        UpwindSystem(st, bad, 0.2)
+    with pytest.raises(ValueError, match="kappa"):
+        UpwindSystem(st, f, -1.0)
