@@ -12,8 +12,10 @@ Two engines:
   whole chunk at each stage. Works for any dynamics, cost and controller.
 - ``"compiled"``: a numba loop over runs, for systems that give a :class:`CompiledSystem`
   (right-hand side, nominal controller and signed distance as ``@njit`` functions); the
-  controller is a :class:`~densafe.policy.GridPolicy` (through
-  :func:`densafe.grid.interp_point_ws`) or the nominal controller itself.
+  controller is a :class:`~densafe.policy.GridPolicy` (the arithmetic of
+  :func:`densafe.grid.interp_point_ws`, written out in the kernel) or the nominal
+  controller itself. One kernel per state dimension and controller kind, compiled once
+  per process.
 
 Per controller the report gives the unsafe count and its Clopper-Pearson bound, the
 clearance (the per-run smallest signed distance: median and worst), the goal fraction,
@@ -34,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
-from densafe.grid import Grid, interp_point_ws, interp_workspace
+from densafe.grid import Grid
 from densafe.policy import GridPolicy
 from densafe.problem import QuadraticCost, SafeControlProblem
 from densafe.resources import check_memory, check_steps
@@ -209,113 +211,196 @@ class VerificationReport:
 
 
 # ---------------------------------------------------------------------- compiled engine
-@numba.njit(cache=True)
-def _control(nominal, p, x, use_grid, table, lo, dx, shape, strides, periodic, clip,  # type: ignore[no-untyped-def]
-             u_lo, u_hi, u2, u, ws):
-    if use_grid:
-        interp_point_ws(table, x, lo, dx, shape, strides, periodic, u2, 0, ws[0], ws[1], ws[2],
-                        ws[3])
-        for j in range(u.shape[0]):
-            u[j] = u2[j, 0]
-    else:
-        nominal(x, p, u)
-    if clip:
-        for j in range(u.shape[0]):
-            if u[j] < u_lo[j]:
-                u[j] = u_lo[j]
-            elif u[j] > u_hi[j]:
-                u[j] = u_hi[j]
+def _make_mc(ndim: int, use_grid: bool) -> Any:
+    """The Monte Carlo kernel for states of ``ndim`` axes under a grid policy
+    (``use_grid``) or the nominal controller, both compile-time constants.
 
+    The structure of :func:`densafe.density.rollout._make_fused`: one kernel per
+    ``(ndim, use_grid)``, its small loops unrolled, the policy's interpolation written out
+    in it. A numba-to-numba call that is not inlined passes every array argument as its
+    unpacked fields and increfs/decrefs it: a per-stage call of the interpolation (12
+    arrays) or of a control helper (16) cost more than the rest of the RK4 step.
+    The system's ``rhs``, ``nominal`` and ``distance`` come in as dispatcher arguments:
+    their types name them, so they are called directly and inlined.
+    """
+    NDIM = ndim
+    NCORNER = 1 << ndim
+    USE_GRID = use_grid
 
-@numba.njit(cache=True)
-def _mc_kernel(rhs, nominal, distance, p, x0, dt, n_steps, use_grid, table, lo, dx, shape,  # type: ignore[no-untyped-def]
-               strides, periodic, blo, bhi, clip, u_lo, u_hi, R, kappa,
-               clear, cost, flags, t_unsafe, final):
-    n = x0.shape[0]
-    m = u_lo.shape[0]
-    decay = math.exp(-kappa * dt)
-    x = np.empty(n)
-    xs = np.empty(n)
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    u = np.empty(m)
-    u0 = np.empty(m)
-    u2 = np.empty((m, 1))
-    ws = interp_workspace(n)
-    for i in range(x0.shape[1]):
-        for a in range(n):
-            x[a] = x0[a, i]
-        d = distance(x, p)
-        dmin = d
-        unsafe = d < 0.0
-        flags[i, 1] = 1 if unsafe else 0
-        tu = 0.0 if unsafe else -1.0
-        left = False
-        bad = False
-        c = 0.0
-        w = 1.0
-        for k in range(n_steps):
-            _control(nominal, p, x, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u, ws)
-            nominal(x, p, u0)
-            q = 0.0  # eq. (26): (u - u0)^T R (u - u0)
-            for a in range(m):
-                for b in range(m):
-                    q += (u[a] - u0[a]) * R[a, b] * (u[b] - u0[b])
-            c += w * q * dt
-            w *= decay
-            rhs(x, u, p, k1)
+    @numba.njit(error_model="numpy")
+    def kernel(rhs, nominal, distance, p, x0, dt, n_steps, table, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
+               periodic, blo, bhi, clip, u_lo, u_hi, R, kappa, clear, cost, flags, t_unsafe,
+               final):
+        """Simulate every column of ``x0`` (n, N) for ``n_steps`` RK4 steps of ``dt``.
+
+        The input is the grid table ``table`` (m, nodes) interpolated with the
+        arithmetic of :func:`densafe.grid.interp_point_ws` (the same operations in the
+        same order, so the same bits), or ``nominal``; clipped to ``[u_lo, u_hi]`` when
+        ``clip``. Per run: ``clear`` the smallest ``distance``, ``cost`` the discounted
+        cost of eq. (26) (left Riemann sum), ``flags`` (unsafe, start unsafe, left the box
+        ``[blo, bhi]`` on a bounded axis, diverged), ``t_unsafe`` and ``final``.
+        """
+        n = NDIM
+        ncorner = NCORNER
+        m = u_lo.shape[0]
+        decay = math.exp(-kappa * dt)
+        hh = 0.5 * dt
+        h6 = dt / 6.0
+        x = np.empty(n)
+        xs = np.empty(n)
+        k1 = np.empty(n)
+        k2 = np.empty(n)
+        k3 = np.empty(n)
+        k4 = np.empty(n)
+        u = np.empty(m)
+        u0 = np.empty(m)
+        frac = np.empty(n)
+        stp = np.empty(n, np.int64)
+        w = np.empty(ncorner)
+        off = np.empty(ncorner, np.int64)
+        for i in range(x0.shape[1]):
             for a in range(n):
-                xs[a] = x[a] + 0.5 * dt * k1[a]
-            _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u, ws)
-            rhs(xs, u, p, k2)
-            for a in range(n):
-                xs[a] = x[a] + 0.5 * dt * k2[a]
-            _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u, ws)
-            rhs(xs, u, p, k3)
-            for a in range(n):
-                xs[a] = x[a] + dt * k3[a]
-            _control(nominal, p, xs, use_grid, table, lo, dx, shape, strides, periodic, clip,
-                     u_lo, u_hi, u2, u, ws)
-            rhs(xs, u, p, k4)
-            finite = True
-            for a in range(n):
-                v = x[a] + dt / 6.0 * (k1[a] + 2.0 * (k2[a] + k3[a]) + k4[a])
-                if not math.isfinite(v):
-                    finite = False
-                if periodic[a] and math.isfinite(v):
-                    L = bhi[a] - blo[a]
-                    y = (v - blo[a]) - L * math.floor((v - blo[a]) / L)
-                    if y >= L:
-                        y = 0.0
-                    v = blo[a] + y
-                elif v < blo[a] or v > bhi[a]:
-                    left = True
-                xs[a] = v
-            if not finite:
-                bad = True
-                if tu < 0.0:
-                    tu = (k + 1) * dt
-                break
-            for a in range(n):
-                x[a] = xs[a]
+                x[a] = x0[a, i]
             d = distance(x, p)
-            if d < dmin:
-                dmin = d
-            if d < 0.0 and tu < 0.0:
-                tu = (k + 1) * dt
-        clear[i] = dmin
-        cost[i] = c
-        flags[i, 0] = 1 if (tu >= 0.0 or bad) else 0
-        flags[i, 2] = 1 if left else 0
-        flags[i, 3] = 1 if bad else 0
-        t_unsafe[i] = tu
-        for a in range(n):
-            final[a, i] = x[a]
+            dmin = d
+            unsafe = d < 0.0
+            flags[i, 1] = 1 if unsafe else 0
+            tu = 0.0 if unsafe else -1.0
+            left = False
+            bad = False
+            c = 0.0
+            wt = 1.0
+            for k in range(n_steps):
+                for st in range(4):
+                    if st == 0:
+                        for a in range(n):
+                            xs[a] = x[a]
+                    elif st == 1:
+                        for a in range(n):
+                            xs[a] = x[a] + hh * k1[a]
+                    elif st == 2:
+                        for a in range(n):
+                            xs[a] = x[a] + hh * k2[a]
+                    else:
+                        for a in range(n):
+                            xs[a] = x[a] + dt * k3[a]
+                    if USE_GRID:  # u(xs): interp_point_ws, written out
+                        finite = True
+                        for a in range(n):
+                            if not math.isfinite(xs[a]):
+                                finite = False
+                        if not finite:
+                            for j in range(m):
+                                u[j] = np.nan
+                        else:
+                            base = 0
+                            for a in range(n):
+                                t = (xs[a] - lo[a]) / dx[a]
+                                nk = shape[a]
+                                if periodic[a]:
+                                    t = t - nk * np.floor(t / nk)
+                                    if t >= nk:
+                                        t = 0.0
+                                    ii = int(t)
+                                    if ii > nk - 1:
+                                        ii = nk - 1
+                                    frac[a] = t - ii
+                                    # the neighbour above the last node is node 0
+                                    stp[a] = strides[a] if ii < nk - 1 else -(nk - 1) * strides[a]
+                                else:
+                                    top = nk - 1
+                                    t = min(max(t, 0.0), float(top))
+                                    ii = min(int(t), top - 1)
+                                    frac[a] = t - ii
+                                    stp[a] = strides[a]
+                                base += ii * strides[a]
+                            w[0] = 1.0
+                            off[0] = base
+                            cnt = 1
+                            for a in range(n):
+                                fa = frac[a]
+                                sa = stp[a]
+                                for j in range(cnt):
+                                    w[j + cnt] = w[j] * fa
+                                    off[j + cnt] = off[j] + sa
+                                    w[j] *= 1.0 - fa
+                                cnt *= 2
+                            for j in range(m):
+                                acc = 0.0
+                                for b in range(ncorner):
+                                    acc += w[b] * table[j, off[b]]
+                                u[j] = acc
+                    else:
+                        nominal(xs, p, u)
+                    if clip:
+                        for j in range(m):
+                            if u[j] < u_lo[j]:
+                                u[j] = u_lo[j]
+                            elif u[j] > u_hi[j]:
+                                u[j] = u_hi[j]
+                    if st == 0:
+                        nominal(x, p, u0)
+                        q = 0.0  # eq. (26): (u - u0)^T R (u - u0)
+                        for a in range(m):
+                            for b in range(m):
+                                q += (u[a] - u0[a]) * R[a, b] * (u[b] - u0[b])
+                        c += wt * q * dt
+                        wt *= decay
+                        rhs(xs, u, p, k1)
+                    elif st == 1:
+                        rhs(xs, u, p, k2)
+                    elif st == 2:
+                        rhs(xs, u, p, k3)
+                    else:
+                        rhs(xs, u, p, k4)
+                finite = True
+                for a in range(n):
+                    v = x[a] + h6 * (k1[a] + 2.0 * (k2[a] + k3[a]) + k4[a])
+                    if not math.isfinite(v):
+                        finite = False
+                    if periodic[a] and math.isfinite(v):
+                        L = bhi[a] - blo[a]
+                        y = (v - blo[a]) - L * math.floor((v - blo[a]) / L)
+                        if y >= L:
+                            y = 0.0
+                        v = blo[a] + y
+                    elif v < blo[a] or v > bhi[a]:
+                        left = True
+                    xs[a] = v
+                if not finite:
+                    bad = True
+                    if tu < 0.0:
+                        tu = (k + 1) * dt
+                    break
+                for a in range(n):
+                    x[a] = xs[a]
+                d = distance(x, p)
+                if d < dmin:
+                    dmin = d
+                if d < 0.0 and tu < 0.0:
+                    tu = (k + 1) * dt
+            clear[i] = dmin
+            cost[i] = c
+            flags[i, 0] = 1 if (tu >= 0.0 or bad) else 0
+            flags[i, 2] = 1 if left else 0
+            flags[i, 3] = 1 if bad else 0
+            t_unsafe[i] = tu
+            for a in range(n):
+                final[a, i] = x[a]
+
+    return kernel
+
+
+_MC_KERNELS: dict[tuple[int, bool], Any] = {}
+
+
+def _mc_kernel(use_grid: bool, *args: Any) -> None:
+    """Run the Monte Carlo kernel for the state dimension of ``args[4]`` (``x0``) and
+    ``use_grid`` (each compiled once per process)."""
+    key = (int(args[4].shape[0]), bool(use_grid))
+    if key not in _MC_KERNELS:
+        _MC_KERNELS[key] = _make_mc(*key)
+    _MC_KERNELS[key](*args)
 
 
 # ---------------------------------------------------------------------- vectorized engine
@@ -547,9 +632,9 @@ def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: Compil
     flags = np.zeros((N, 4), dtype=np.int8)
     t_un, final = np.empty(N), np.empty((n, N))
     x = np.ascontiguousarray(_wrap(np.asarray(x0, float), box))
-    _mc_kernel(compiled.rhs, compiled.nominal, compiled.distance,
+    _mc_kernel(use_grid, compiled.rhs, compiled.nominal, compiled.distance,
                np.ascontiguousarray(compiled.p, dtype=float), x, float(dt), int(n_steps),
-               use_grid, table, lo, dx, shape, strides, per, blo, bhi, bool(clip),
+               table, lo, dx, shape, strides, per, blo, bhi, bool(clip),
                np.ascontiguousarray(problem.u_lo), np.ascontiguousarray(problem.u_hi),
                np.ascontiguousarray(cost.R), float(problem.kappa), clear, c, flags, t_un, final)
     div = flags[:, 3] > 0

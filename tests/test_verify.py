@@ -3,6 +3,7 @@
 import json
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -108,6 +109,113 @@ def test_compiled_engine_matches_vectorized():
     assert np.all(simulate(prob, u0, x0, **kw).cost == 0)  # u0 costs nothing (eq. 26)
     with pytest.raises(ValueError, match="compiled"):
         simulate(prob, lambda x: u0(x), x0, engine="compiled", **kw)
+
+
+# A unicycle with two inputs (turn rate, lateral push) and a periodic heading, compiled in
+# the test: the compiled kernel's periodic wrap, two inputs, a full R and the box exits.
+@numba.njit
+def _uni_rhs(x, u, p, out):  # type: ignore[no-untyped-def]
+    out[0] = p[0] * math.cos(x[2])
+    out[1] = p[0] * math.sin(x[2]) + u[1]
+    out[2] = u[0]
+
+
+@numba.njit
+def _uni_u0(x, p, out):  # type: ignore[no-untyped-def]
+    out[0] = -0.8 * x[1] + 0.3 * math.sin(x[2])
+    out[1] = -0.2 * x[1]
+
+
+@numba.njit
+def _uni_distance(x, p):  # type: ignore[no-untyped-def]
+    return math.hypot(x[0] - p[1], x[1]) - p[2]
+
+
+def _unicycle():
+    from densafe.verify import CompiledSystem
+
+    p = np.array([1.0, 1.0, 0.4])
+
+    def dyn(x, u):
+        return np.stack([p[0] * np.cos(x[2]), p[0] * np.sin(x[2]) + u[1], u[0]])
+
+    def u0(x):
+        return np.stack([-0.8 * x[1] + 0.3 * np.sin(x[2]), -0.2 * x[1]])
+
+    def dist(x):
+        return np.hypot(x[0] - p[1], x[1]) - p[2]
+
+    prob = SafeControlProblem(
+        dynamics=dyn, cost=QuadraticCost(R=[[1.0, 0.3], [0.3, 2.0]], reference=u0), kappa=0.4,
+        u_lo=[-1.5, -0.5], u_hi=[1.5, 0.5], danger=lambda x: dist(x) < 0,
+        supply=TruncatedGaussian([-1.0, 0.0, 0.0], [0.3, 0.3, 3.0], [-2.0, -2.0, -np.pi],
+                                 [2.0, 2.0, np.pi]), distance=dist)
+    return prob, u0, CompiledSystem(_uni_rhs, _uni_u0, _uni_distance, p)
+
+
+def test_compiled_engine_periodic_two_inputs_matches_vectorized():
+    prob, u0, comp = _unicycle()
+    g = Grid([-2.0, -2.0, -np.pi], [2.0, 2.0, np.pi], (9, 11, 8), periodic=[False, False, True])
+    rng = np.random.default_rng(4)
+    pol = GridPolicy(g, 2.0 * rng.standard_normal((2,) + g.shape))  # clips, both inputs
+    x0 = prob.supply.sample(60, 2)
+    kw = dict(dt=0.01, horizon=4.0, grid=g, compiled=comp, nominal=u0)
+    for c in (pol, u0):
+        a = simulate(prob, c, x0, engine="compiled", **kw)
+        b = simulate(prob, c, x0, engine="vectorized", **kw)
+        for f in ("clearance", "cost", "final", "t_unsafe"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9)
+        for f in ("unsafe", "start_unsafe", "left_grid", "diverged"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+        assert np.all((a.final[2] >= -np.pi) & (a.final[2] < np.pi))
+        assert 0 < a.left_grid.sum() < a.left_grid.size  # some runs leave the box, not all
+        assert 0 < a.unsafe.sum() < a.unsafe.size
+    assert np.all(simulate(prob, u0, x0, clip_input=False, **kw).cost == 0)  # eq. (26)
+    assert np.all(simulate(prob, pol, x0, **kw).cost > 0)
+
+
+@numba.njit
+def _blowup_rhs(x, u, p, out):  # type: ignore[no-untyped-def]
+    out[0] = x[0] * x[0] + u[0]
+
+
+@numba.njit
+def _blowup_u0(x, p, out):  # type: ignore[no-untyped-def]
+    out[0] = 0.0
+
+
+@numba.njit
+def _blowup_distance(x, p):  # type: ignore[no-untyped-def]
+    return 1.0 - 0.0 * x[0]
+
+
+def test_compiled_engine_catches_finite_escape_time():
+    """x' = x^2 escapes at t = 1 / x0; a zero grid policy and u0 = 0 both give it."""
+    from densafe.verify import CompiledSystem
+
+    comp = CompiledSystem(_blowup_rhs, _blowup_u0, _blowup_distance, np.zeros(1))
+    prob = SafeControlProblem(
+        dynamics=ControlAffine(lambda x: x * x, lambda x: np.ones((1, 1) + x.shape[1:])),
+        cost=QuadraticCost(R=[[1.0]], reference=lambda x: np.zeros_like(x)), kappa=0.1,
+        u_lo=[-1.0], u_hi=[1.0], danger=lambda x: np.zeros(x.shape[1:], dtype=bool),
+        supply=TruncatedGaussian([0.0], [1.0], [-1.0], [1.0]),
+        distance=lambda x: 1.0 - 0.0 * x[0])
+    g = Grid([-1.0], [1e6], (4,))
+    x0 = np.array([[0.5, 1.0, 2.0, -0.5]])
+    dt = 1e-3
+    for c in (GridPolicy(g, np.zeros((1, 4))), prob.cost.reference):
+        r = simulate(prob, c, x0, dt=dt, horizon=3.0, grid=g, compiled=comp,
+                     nominal=prob.cost.reference, engine="compiled")
+        np.testing.assert_array_equal(r.diverged, [True, True, True, False])
+        np.testing.assert_array_equal(r.unsafe, [True, True, True, False])
+        np.testing.assert_allclose(r.t_unsafe[:3], [2.0, 1.0, 0.5], atol=5 * dt)
+        assert r.t_unsafe[3] == -1.0 and r.final[0, 3] == pytest.approx(-0.5 / 2.5)
+        np.testing.assert_array_equal(r.left_grid, [True, True, True, False])
+        assert np.all(np.isfinite(r.final[0, :3]) & (r.final[0, :3] > 1e6))  # last finite
+        v = simulate(prob, c, x0, dt=dt, horizon=3.0, grid=g, compiled=comp,
+                     nominal=prob.cost.reference, engine="vectorized")
+        np.testing.assert_array_equal(v.diverged, r.diverged)
+        np.testing.assert_allclose(v.t_unsafe, r.t_unsafe, atol=1.5 * dt)
 
 
 def test_sizes_are_refused_before_any_work():
