@@ -17,10 +17,12 @@ __all__ = [
     "MAX_STEPS",
 ]
 
-#: Peak bytes per grid node of one HJB solve with a scalar input (policy iteration with the
-#: ILU(0)-BiCGSTAB solver, measured on a 148k-node 4-D grid), plus ``8 * (2n + 1)`` per state
-#: dimension for the stencil tables; the estimate of :func:`hjb_bytes`.
-HJB_BYTES_PER_NODE = 300
+#: Bytes per grid node of one HJB solve that do not depend on the dimensions: the budget of
+#: :mod:`densafe.hjb.solver` (penalty, right-hand side, value, diagonal, pivots, sweep and
+#: Krylov vectors: 128) with allocator slack; :func:`hjb_bytes` adds the parts that grow
+#: with ``n`` axes and ``m`` inputs (the Segway, n = 4 and m = 1: 288 B/node, against 176
+#: measured above the process's baseline, ``benchmarks/scaling.py``).
+HJB_BYTES_PER_NODE = 160
 
 #: Largest number of time steps one simulation may take (a step of 1e-12 s over a horizon
 #: of seconds is a typo, not a request).
@@ -65,8 +67,12 @@ def check_memory(needed: float, what: str, *, fraction: float = 0.9) -> None:
 
 
 def hjb_bytes(n_nodes: int, ndim: int, n_inputs: int) -> int:
-    """Estimated peak bytes of :func:`densafe.solve_hjb` on ``n_nodes`` nodes."""
-    return int(n_nodes) * (HJB_BYTES_PER_NODE + 8 * (2 * ndim + 1) * 3 + 16 * n_inputs * ndim)
+    """Estimated peak bytes of :func:`densafe.solve_hjb` on ``n_nodes`` nodes: the solve
+    phase's couplings and drift (``16 n``), policy and model (``24 m``), and the exact
+    model's full-grid fields while it is set up (``8 n m + 8 m^2``), with the constant
+    :data:`HJB_BYTES_PER_NODE`. Plain callables evaluated on the whole grid may need more."""
+    n, m = int(ndim), int(n_inputs)
+    return int(n_nodes) * (HJB_BYTES_PER_NODE + 16 * n + 24 * m + 8 * n * m + 8 * m * m)
 
 
 def check_steps(steps: float, what: str) -> int:
