@@ -122,3 +122,74 @@ def test_refuses_a_bad_drift_or_ordering():
         UpwindSystem(st, bad, 0.2)
     with pytest.raises(ValueError, match="kappa"):
         UpwindSystem(st, f, -1.0)
+
+
+def _dubins(plain: bool):
+    from densafe.problem import ControlAffine, QuadraticCost
+
+    speed, wmax = 1.0, 1.5
+
+    def wrap(a):
+        return (a + np.pi) % (2 * np.pi) - np.pi
+
+    def ref(x):
+        return np.clip(2.0 * wrap(np.arctan2(-x[1], 2.0 - x[0]) - x[2]), -wmax, wmax)[None]
+
+    def drift(x):
+        return np.stack([speed * np.cos(x[2]), speed * np.sin(x[2]), np.zeros_like(x[0])])
+
+    def gmat(x):
+        z = np.zeros_like(x[0])
+        return np.stack([z, z, np.ones_like(x[0])])[:, None]
+
+    if plain:
+        def F(x, u):
+            return drift(x) + gmat(x)[:, 0] * u[0]
+
+        def C(x, u):
+            return (u[0] - ref(x)[0]) ** 2
+    else:
+        F = ControlAffine(drift, gmat)
+        C = QuadraticCost(R=[[1.0]], reference=ref)
+    grid = Grid([-3.0, -2.5, -np.pi], [3.0, 2.5, np.pi], (41, 33, 24),
+                periodic=[False, False, True])
+    danger = (grid.points()[0] ** 2 + (grid.points()[1] + 0.35) ** 2) < 0.25
+    return grid, dict(dynamics=F, cost=C, kappa=0.5, u_lo=[-wmax], u_hi=[wmax],
+                      sigma=50.0, danger=danger)
+
+
+@pytest.mark.parametrize("plain", [False, True])
+def test_solve_hjb_gives_the_slot_table_answer(plain, monkeypatch):
+    """A user-style check on a system the compact path was not built on (a Dubins car with
+    a periodic heading, typed callables evaluated in slabs, or plain ones): policy iteration
+    on the compact system reaches the fixed point the slot-table system reaches."""
+    from densafe.hjb import solve_hjb, solver
+
+    grid, kw = _dubins(plain)
+    monkeypatch.setattr(solver, "_SLAB_NODES", 2000)  # several slabs on this small grid
+    new = solve_hjb(grid, **kw)
+    monkeypatch.setattr(solver._Evaluator, "system",
+                        lambda self, drift: StencilSystem.from_drift(self.stencil, drift,
+                                                                     self.kappa))
+    old = solve_hjb(grid, **kw)
+    assert new.converged and old.converged
+    assert new.improvement == ("probed-exact" if plain else "typed-exact")
+    scale = np.max(np.abs(old.value))
+    assert np.max(np.abs(new.value - old.value)) <= 1e-7 * scale
+    assert new.iterations == old.iterations
+    np.testing.assert_allclose(new.policy, old.policy, atol=1e-6 * 3.0)
+
+
+def test_slabs_change_nothing(monkeypatch):
+    """Typed callables evaluated slab by slab give the whole-grid answer bit for bit."""
+    from densafe.hjb import solve_hjb, solver
+
+    grid, kw = _dubins(False)
+    monkeypatch.setattr(solver, "_SLAB_NODES", 1500)
+    assert len(solver._slabs(grid, True)) > 5
+    sliced = solve_hjb(grid, **kw)
+    monkeypatch.setattr(solver, "_SLAB_NODES", 10**9)
+    assert len(solver._slabs(grid, True)) == 1
+    whole = solve_hjb(grid, **kw)
+    np.testing.assert_array_equal(sliced.value, whole.value)
+    np.testing.assert_array_equal(sliced.policy, whole.policy)
