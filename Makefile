@@ -46,7 +46,8 @@ clean:
 MPI_VENV := build/venv-mpi
 MPI_STAMP := $(MPI_VENV)/.installed
 MPI_ENV := PETSC_DIR=$$(ls -d /usr/lib/petscdir/petsc3.*/x86_64-linux-gnu-real | tail -n 1) \
-	NUMBA_CACHE_DIR=$(CURDIR)/build/numba-mpi OMPI_MCA_rmaps_base_oversubscribe=1 MPLBACKEND=Agg
+	NUMBA_CACHE_DIR=$(CURDIR)/build/numba-mpi NUMBA_NUM_THREADS=1 OMPI_MCA_rmaps_base_oversubscribe=1 \
+	MPLBACKEND=Agg
 MPIEXEC := mpiexec --allow-run-as-root --oversubscribe
 
 $(MPI_STAMP): pyproject.toml

@@ -7,11 +7,15 @@
    :func:`densafe.density.rollout` in the same process (generic: numpy per step; buffered:
    preallocated stages; compiled: the Segway's compiled right-hand side fused with the
    policy interpolation in one kernel), wall and CPU seconds, and a check that all three
-   give the same states bit for bit. Baseline: a Python loop over trajectories (same RK4,
-   same policy), timed on a few and scaled.
+   give the same states bit for bit. The compiled engine runs at one numba thread (its
+   serial kernel) and at ``NUMBA_NUM_THREADS`` (its parallel kernel), the two interleaved
+   repeat by repeat, and the two must agree bit for bit. Baseline: a Python loop over
+   trajectories (same RK4, same policy), timed on a few and scaled.
 2. KDE: 10^7 weighted samples onto the 148176-node Segway grid, h = 1.5 spacings.
-   Target <= 2 s. Baseline: loop-free numpy (per-axis weights, ``np.add.at`` over the
-   support offsets), timed on 10^6 samples and scaled.
+   Target <= 2 s. At one thread (the serial scatter) and at ``NUMBA_NUM_THREADS``
+   (axis-0 slabs on the threads), interleaved, bit for bit the same field. Baseline:
+   loop-free numpy (per-axis weights, ``np.add.at`` over the support offsets), timed on
+   10^6 samples and scaled.
 
 ``--big`` (issue 10, the dual at scale; minutes): KDE of 10^8 weighted samples onto a
 10^7-node 4-D grid (fed in chunks of 10^7 samples), a compiled rollout of 10^5 Segway
@@ -105,7 +109,7 @@ def big() -> None:
     the process so far) belongs to its own case.
     """
     rng = np.random.default_rng(1)
-    print(f"peak RSS at start {peak_rss_gb():.2f} GB")
+    print(f"threads {numba.get_num_threads()}; peak RSS at start {peak_rss_gb():.2f} GB")
     F, _ = segway_F()
     pol = policy()
     fc = closed_loop(F, pol, compiled=segway_compiled())
@@ -146,6 +150,27 @@ def big() -> None:
           f"mass {rho.sum() * G.cell_volume:.6f}")
 
 
+def threads_side_by_side(fn, threads, repeats):  # type: ignore[no-untyped-def]
+    """Median wall and CPU seconds of ``fn`` at each thread count of ``threads``, the counts
+    interleaved repeat by repeat (a shared machine's load then hits all alike); returns
+    ``{t: (wall, cpu)}`` and the last result at each count."""
+    before = numba.get_num_threads()
+    ws: dict[int, list[float]] = {t: [] for t in threads}
+    cs: dict[int, list[float]] = {t: [] for t in threads}
+    last = {}
+    try:
+        for _ in range(repeats):
+            for t in threads:
+                numba.set_num_threads(t)
+                w, c = time.perf_counter(), time.process_time()
+                last[t] = fn()
+                ws[t].append(time.perf_counter() - w)
+                cs[t].append(time.process_time() - c)
+    finally:
+        numba.set_num_threads(before)
+    return {t: (statistics.median(ws[t]), statistics.median(cs[t])) for t in threads}, last
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
@@ -154,6 +179,8 @@ def main() -> None:
     if args.big:
         big()
         return
+    T = numba.get_num_threads()  # NUMBA_NUM_THREADS; the default runs use all of them
+    threads = [1, T] if T > 1 else [1]
     F, src = segway_F()
     pol = policy()
     f = closed_loop(F, pol, compiled=segway_compiled())
@@ -162,15 +189,27 @@ def main() -> None:
     x0 = x0_segway(N, rng)
     roll: dict[str, tuple[float, float]] = {}
     finals = {}
-    for eng in ("generic", "buffered", "compiled"):
+    for eng in ("generic", "buffered"):
         rollout(f, x0[:, :10], t_s=t_s, n_steps=3, engine=eng)  # compile
         roll[eng] = med_cpu(lambda eng=eng: rollout(f, x0, t_s=t_s, n_steps=M,
-                                                     record_every=10, engine=eng),
-                            args.repeats if eng == "compiled" else 1)
+                                                     record_every=10, engine=eng), 1)
         finals[eng] = rollout(f, x0[:, :200], t_s=t_s, n_steps=M, record_every=M,
                               engine=eng).final
+    # the compiled engine: its serial kernel (one thread) and its parallel kernel (T threads)
+    for t in threads:
+        numba.set_num_threads(t)
+        rollout(f, x0[:, :100], t_s=t_s, n_steps=3, engine="compiled")  # compile
+        finals[f"compiled/{t}"] = rollout(f, x0[:, :200], t_s=t_s, n_steps=M, record_every=M,
+                                          engine="compiled").final
+    numba.set_num_threads(T)
+    by_t, states = threads_side_by_side(
+        lambda: rollout(f, x0, t_s=t_s, n_steps=M, record_every=10, engine="compiled").states,
+        threads, args.repeats)
+    for t in threads:
+        roll[f"compiled/{t}"] = by_t[t]
     same = all(np.array_equal(finals[e], finals["generic"]) for e in finals)
-    t_roll = roll["compiled"][0]
+    same_t = all(np.array_equal(states[t], states[1]) for t in threads)
+    t_roll = roll[f"compiled/{T}"][0]
 
     def naive_one(x):  # type: ignore[no-untyped-def]
         for _ in range(M):
@@ -188,8 +227,14 @@ def main() -> None:
     s = GRID.lo[:, None] + (GRID.hi - GRID.lo)[:, None] * rng.random((4, S))
     w = np.full(S, 1.0 / S)
     h = 1.5 * GRID.spacing
-    kde_on_grid(GRID, s[:, :100], w[:100], h)  # compile
-    t_kde = med(lambda: kde_on_grid(GRID, s, w, h), args.repeats)
+    for t in threads:
+        numba.set_num_threads(t)
+        kde_on_grid(GRID, s[:, :100_000], w[:100_000], h)  # compile
+    numba.set_num_threads(T)
+    kde_t, rhos = threads_side_by_side(lambda: kde_on_grid(GRID, s, w, h), threads,
+                                       args.repeats)
+    same_kde = all(np.array_equal(rhos[t], rhos[1]) for t in threads)
+    t_kde = kde_t[T][0]
 
     def naive_kde(s, w):  # type: ignore[no-untyped-def]
         out = np.zeros(GRID.size)
@@ -210,17 +255,28 @@ def main() -> None:
 
     Sb = 10**6
     t_naive_kde = med(lambda: naive_kde(s[:, :Sb], w[:Sb]), 1) * S / Sb
-    print(f"numba threads: {numba.get_num_threads()}; Segway model: {src}; repeats {args.repeats}")
+    print(f"threads: {T} (numba.get_num_threads()); Segway model: {src}; "
+          f"repeats {args.repeats}")
     print(f"{'case':58s} {'median s':>9s} {'target':>7s} {'naive s':>9s} {'speed-up':>8s}")
-    print(f"{'rollout 1e4 traj x 2500 RK4 steps, grid policy (compiled)':58s} {t_roll:9.2f} "
-          f"{5.0:7.1f} {t_naive_roll:9.1f} {t_naive_roll / t_roll:8.1f}")
-    print(f"{'KDE 1e7 samples -> 148176 nodes, h = 1.5 dx':58s} {t_kde:9.2f} {2.0:7.1f} "
-          f"{t_naive_kde:9.1f} {t_naive_kde / t_kde:8.1f}")
-    print("rollout engines (1e4 x 2500; generic and buffered one run each):")
+    print(f"{f'rollout 1e4 traj x 2500 RK4 steps, grid policy (compiled, {T} thr)':58s} "
+          f"{t_roll:9.2f} {5.0:7.1f} {t_naive_roll:9.1f} {t_naive_roll / t_roll:8.1f}")
+    print(f"{f'KDE 1e7 samples -> 148176 nodes, h = 1.5 dx ({T} thr)':58s} {t_kde:9.2f} "
+          f"{2.0:7.1f} {t_naive_kde:9.1f} {t_naive_kde / t_kde:8.1f}")
+    print("rollout engines (1e4 x 2500; generic and buffered one run each; compiled/t: "
+          "t threads):")
     for eng, (wall, cpu) in roll.items():
-        print(f"  {eng:9s} wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
+        print(f"  {eng:11s} wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
               f"(generic / this: {roll['generic'][0] / wall:5.2f}x wall)")
-    print(f"  engines agree bit for bit on 200 trajectories: {same}")
+    print(f"  engines agree bit for bit on 200 trajectories: {same}; the compiled engine at "
+          f"{threads} threads on all 1e4: {same_t}")
+    print("KDE by threads (1e7 samples; one thread is the serial kernel):")
+    for t, (wall, cpu) in kde_t.items():
+        print(f"  {t:3d} thr wall {wall:7.2f} s  cpu {cpu:7.2f} s  "
+              f"(1 thread / this: {kde_t[1][0] / wall:5.2f}x wall)")
+    print(f"  fields agree bit for bit: {same_kde}")
+    wall_cpu = [c / w for w, c in [*by_t.values(), *kde_t.values()]]
+    print(f"  (cpu / wall of the timed runs: {', '.join(f'{r:.2f}' for r in wall_cpu)}; "
+          f"below the thread count where the machine's other jobs hold cores)")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,16 @@ between nodes stays symmetric (the primal penalty of Algorithm 1 is still its ad
 distances the short way round, so a sample near the seam deposits on both sides of it and
 no mass is lost there. A periodic axis needs ``h_k < period_k / 2``.
 
+**Threads.** With more than one numba thread (``NUMBA_NUM_THREADS``,
+``numba.set_num_threads``) :func:`kde_scatter` cuts the axis-0 rows of nodes into slabs of
+about equal sample counts, one per thread (Python threads running the compiled scatter
+without the GIL: no numba threading layer). Each thread walks all the samples in order and
+deposits only on its own slab, so every node receives its terms in the serial order, and
+each sample's outflow is summed once, in sample order: field and outflow are the serial
+scatter's bit for bit, whatever the thread count, with no copy of the grid per thread.
+The price: every thread finds the axis-0 support of every sample, and a sample across a
+cut has its weights computed by each slab it touches.
+
 References
 ----------
 V. A. Epanechnikov, "Non-parametric estimation of a multivariate probability density",
@@ -29,11 +39,14 @@ M. P. Wand and M. C. Jones, *Kernel Smoothing*, Chapman & Hall, 1995.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.grid import Grid
+from densafe.tasks import run_tasks
 
 __all__ = [
     "epanechnikov",
@@ -218,9 +231,54 @@ def kde_scatter(
     if s.shape[1] == 0:
         return 0.0
     lo, dx, shape, strides, periodic = grid.kernel_constants()
-    return float(
-        _scatter(s, w, lo, dx, shape, strides, periodic, h, bool(normalize), out.reshape(-1))
-    )
+    flat = out.reshape(-1)
+    S = s.shape[1]
+    T = _threads(S)
+    if T > 1 and shape[0] > 1:
+        cuts = _slab_cuts(s[0], float(lo[0]), float(dx[0]), int(shape[0]), bool(periodic[0]),
+                          min(T, int(shape[0])))
+        if cuts.size > 2:
+            return float(_scatter_slabs(s, w, lo, dx, shape, strides, periodic, h,
+                                        bool(normalize), flat, cuts, PIECE, T))
+    return float(_scatter(s, w, lo, dx, shape, strides, periodic, h, bool(normalize), flat,
+                          0, int(shape[0]), 0, S, _NO_TERMS))
+
+
+#: Threads of :func:`kde_scatter`: None takes ``numba.get_num_threads()``
+#: (``NUMBA_NUM_THREADS``, ``numba.set_num_threads``) from :data:`PARALLEL_MIN_SAMPLES`
+#: samples on, False one, True at least two (to exercise the threaded path anywhere). The
+#: result is the same bit for bit whatever the count.
+PARALLEL: bool | None = None
+#: Fewest samples for which :func:`kde_scatter` starts threads (by default).
+PARALLEL_MIN_SAMPLES = 20_000
+#: Samples per pass of the threaded scatter (its outflow buffer: 8 bytes each).
+PIECE = 1 << 20
+_NO_TERMS = np.empty(0)
+
+
+def _threads(S: int) -> int:
+    if PARALLEL is not None:
+        return max(2, int(numba.get_num_threads())) if PARALLEL else 1
+    return int(numba.get_num_threads()) if S >= PARALLEL_MIN_SAMPLES else 1
+
+
+def _slab_cuts(x0: Array, lo: float, dx: float, n0: int, periodic: bool,
+               nslab: int) -> NDArray[np.int64]:
+    """Axis-0 node rows ``0 = cuts[0] < ... < cuts[-1] = n0`` cut into at most ``nslab``
+    slabs of about equal sample counts (by the rows of a subsample's nearest nodes): the
+    load of each thread of :func:`_scatter_slabs`. Only the speed depends on the cuts."""
+    x = x0[:: max(1, x0.size // 65536)]
+    t = (x - lo) / dx
+    if periodic:
+        t = np.mod(t, n0)
+    rows = np.clip(np.rint(t), 0, n0 - 1).astype(np.int64)
+    cum = np.cumsum(np.bincount(rows, minlength=n0))  # samples in rows 0 .. r
+    target = cum[-1] * np.arange(1, nslab) / nslab
+    r = np.searchsorted(cum, target, side="left")  # the row where the target count falls
+    below = np.where(r > 0, cum[np.maximum(r - 1, 0)], 0)
+    inner = np.where(target - below < cum[r] - target, r, r + 1)  # cut before or after it
+    cuts = np.unique(np.concatenate([[0], np.clip(inner, 1, n0 - 1), [n0]]))
+    return np.asarray(cuts, dtype=np.int64)
 
 
 def kde_on_grid(
@@ -302,11 +360,19 @@ def _axis_weights(xk, lo, dx, hk, nk, per, normalize, wrow, irow):  # type: igno
     return c, inside * dx
 
 
-@numba.njit(cache=True)
-def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, out):  # type: ignore[no-untyped-def]
-    # serial on purpose (the machine is shared; threads that wait for busy cores lose)
+@numba.njit(cache=True, nogil=True)
+def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, out, r0, r1,  # type: ignore[no-untyped-def]
+             s0, s1, oterm):
+    """Deposit the kernels of samples ``s0 .. s1 - 1`` on the nodes whose axis-0 index lies
+    in the slab ``[r0, r1)`` (``[0, shape[0])``: every node) and return their outflow.
+
+    Each node receives its terms in sample order whatever the slab, so slabs scattered
+    apart (on any threads: the kernel runs without the GIL) add up to the whole scatter
+    bit for bit. A sample's outflow belongs to the slab of the first node of its axis-0
+    support (to the slab with ``r0 == 0`` when it has none); with a non-empty ``oterm`` the
+    slab writes the terms of its samples to ``oterm[s - s0]`` instead of summing them.
+    """
     n = samples.shape[0]
-    S = samples.shape[1]
     L = 1
     for k in range(n):
         Lk = int(2.0 * h[k] / dx[k]) + 3
@@ -319,12 +385,15 @@ def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, o
     idx = np.zeros(n_out + 1, np.int64)
     pw = np.empty(n_out + 1)
     poff = np.empty(n_out + 1, np.int64)
+    whole = r0 <= 0 and r1 >= shape[0]
+    terms = oterm.shape[0] > 0
     outflow = 0.0
-    for s in range(S):
+    for s in range(s0, s1):
         w = weights[s]
         if w == 0.0:
             continue
         frac = 1.0
+        own = True
         for k in range(n):
             # _axis_weights written out on the rows of the 2-D buffers: a call per axis and
             # sample (with its row views) costs more than the arithmetic
@@ -372,12 +441,29 @@ def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, o
                 else:
                     fk = inside * dxk
             cnt[k] = c
+            if k == 0 and not whole:
+                # this slab's share of the sample: its axis-0 nodes in [r0, r1), kept in order
+                own = r0 == 0 if c == 0 else r0 <= ibuf[0, 0] < r1
+                kept = 0
+                for j in range(c):
+                    ii = ibuf[0, j]
+                    if r0 <= ii < r1:
+                        wbuf[0, kept] = wbuf[0, j]
+                        ibuf[0, kept] = ii
+                        kept += 1
+                cnt[0] = kept
+                if kept == 0 and not own:
+                    break
             frac *= fk
             if c == 0:
                 frac = 0.0
                 break
-        outflow += w * (1.0 - frac)
-        if frac == 0.0:
+        if own:
+            if terms:
+                oterm[s - s0] = w * (1.0 - frac)
+            else:
+                outflow += w * (1.0 - frac)
+        if frac == 0.0 or cnt[0] == 0:
             continue
         if n == 1:
             for c in range(cnt[0]):
@@ -413,6 +499,36 @@ def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, o
                 pw[j + 1] = pw[j] * wbuf[j, idx[j]]
                 poff[j + 1] = poff[j] + ibuf[j, idx[j]] * strides[j]
     return outflow
+
+
+def _scatter_slabs(samples: Array, weights: Array, lo: Array, dx: Array, shape: Any,
+                   strides: Any, periodic: Any, h: Array, normalize: bool, out: Array,
+                   cuts: Any, piece: int, threads: int) -> float:
+    """:func:`_scatter` with the axis-0 slabs ``cuts[t] .. cuts[t + 1]`` on ``threads``
+    threads, ``piece`` samples at a time; the outflow terms are summed in sample order (the
+    serial sum). The node field and the outflow equal the serial scatter's bit for bit."""
+    S = samples.shape[1]
+    oterm = np.empty(max(1, min(S, piece)))
+    outflow = 0.0
+    for s0 in range(0, S, piece):
+        s1 = min(S, s0 + piece)
+
+        def slab(t: int, s0: int = s0, s1: int = s1) -> None:
+            _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, out,
+                     int(cuts[t]), int(cuts[t + 1]), s0, s1, oterm)
+
+        run_tasks(slab, len(cuts) - 1, threads)
+        outflow = float(_add_terms(outflow, weights, oterm, s0, s1))
+    return outflow
+
+
+@numba.njit(cache=True)
+def _add_terms(total, weights, oterm, s0, s1):  # type: ignore[no-untyped-def]
+    # the serial outflow sum: the terms of samples s0 .. s1 - 1 in order, zero weights skipped
+    for s in range(s0, s1):
+        if weights[s] != 0.0:
+            total += oterm[s - s0]
+    return total
 
 
 @numba.njit(cache=True)

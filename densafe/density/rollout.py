@@ -8,8 +8,12 @@ loop over trajectories. Three engines (``engine=`` of :func:`rollout`):
     :class:`~densafe.policy.GridPolicy` and whose dynamics come with a compiled right-hand
     side (``closed_loop(F, policy, compiled=system.compiled(params))``): RK4 (or Euler),
     the policy's multilinear interpolation, the periodic wrap and the finiteness test run
-    in one serial numba kernel, trajectory by trajectory over a block of steps, so the few
-    table cells a trajectory visits stay in cache.
+    in one numba kernel, trajectory by trajectory over a block of steps, so the few table
+    cells a trajectory visits stay in cache. Trajectories are independent: with more than
+    one numba thread (``NUMBA_NUM_THREADS``, ``numba.set_num_threads``) the kernel, which
+    runs without the GIL, advances ranges of trajectories on that many Python threads
+    (:func:`densafe.tasks.run_tasks`), with the same results bit for bit, whatever
+    the thread count.
 ``"buffered"``
     A :class:`ClosedLoop` with a grid policy and plain numpy dynamics: the policy in one
     compiled pass per stage, ``F`` vectorized, the RK4 stages in preallocated buffers.
@@ -35,6 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from densafe.grid import Grid
 from densafe.policy import OUTSIDE_MODES, GridPolicy
 from densafe.resources import check_memory, check_steps
+from densafe.tasks import run_tasks
 
 __all__ = [
     "ClosedLoop", "ENGINES", "Rollout", "RolloutError", "rollout", "closed_loop",
@@ -235,6 +240,25 @@ _METHODS = {"rk4": _rk4, "euler": _euler}
 
 
 # ------------------------------------------------------------------ compiled engine
+#: Fewest trajectories per task of the threaded compiled engine (the tasks of one kernel
+#: call are handed to the threads one by one, about four per thread).
+TASK_TRAJECTORIES = 32
+#: Threads of the compiled engine: None takes ``numba.get_num_threads()``
+#: (``NUMBA_NUM_THREADS``, ``numba.set_num_threads``; 1 runs the kernel in the calling
+#: thread alone), False one, True at least two (to exercise the threaded path anywhere).
+#: Results are the same bit for bit whatever the count.
+PARALLEL: bool | None = None
+
+
+def _threads(N: int) -> int:
+    """Threads for a compiled-engine call on ``N`` trajectories (at most one per
+    :data:`TASK_TRAJECTORIES`)."""
+    t = int(numba.get_num_threads())
+    if PARALLEL is not None:
+        t = max(2, t) if PARALLEL else 1
+    return max(1, min(t, N // TASK_TRAJECTORIES))
+
+
 def _make_fused(ndim: int, euler_method: bool) -> Any:
     """The fused kernel with the state dimension a compile-time constant
     and the number of stages compile-time constants (its small loops then unroll)."""
@@ -242,25 +266,27 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
     NCORNER = 1 << ndim
     NSTAGE = 1 if euler_method else 4
 
-    @numba.njit(error_model="numpy")
-    def kernel(rhs, p, X, s0, nsub, substeps, h, euler, table, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
-               per, blo, bhi, mode, wrap_on, wlo, wL, wper, every, out, bad, info, bad_state):
-        """Advance every column of ``X`` (n, N) by ``nsub`` substeps of RK4/Euler, in place.
+    @numba.njit(error_model="numpy", nogil=True)
+    def kernel(rhs, p, X, s0, nsub, substeps, h, table, lo, dx, shape, strides, per, blo,  # type: ignore[no-untyped-def]
+               bhi, mode, wrap_on, wlo, wL, wper, every, out, bad, ostep, ostate, i0, i1):
+        """Advance the columns ``i0 .. i1 - 1`` of ``X`` (n, N) by ``nsub`` substeps of
+        RK4/Euler, in place, one trajectory after the other (without the GIL: threads may
+        run it on disjoint column ranges at once).
 
         The policy is the grid table ``table`` (m, nodes), interpolated multilinearly with
         the arithmetic of :func:`densafe.grid.interp_many` (periodic axes wrap, bounded ones
         clamp; the same roundings, so the engines agree bit for bit), with its out-of-box
-        modes (0 clamp, 1 nan, 2 raise: ``info = (trajectory, substep)`` and ``bad_state``
-        the offending stage state). It is written out here, not called, because a call per
-        stage (4 scratch allocations and the argument reference counts) costs about as much
-        as the rest of the step.
+        modes (0 clamp, 1 nan, 2 raise: the trajectory stops, ``ostep[i]`` is the substep
+        and ``ostate[:, i]`` the offending stage state). It is written out here, not called,
+        because a call per stage (4 scratch allocations and the argument reference counts)
+        costs about as much as the rest of the step.
         ``s0`` is the global substep count at entry (a multiple of ``every``). The state after
         global substep ``g`` is written to ``out[:, i, (g - s0) // every - 1]`` when
         ``g % every == 0``; at every sampling-interval end (``g % substeps == 0``) a non-finite
-        state stops the trajectory and sets ``bad[i] = g``.
+        state stops the trajectory and sets ``bad[i] = g``. Trajectory ``i`` reads and
+        writes only its own slots, so ranges may run in any order, on any thread.
         """
         n = NDIM
-        N = X.shape[1]
         m = table.shape[0]
         ncorner = NCORNER
         x = np.empty(n)
@@ -277,9 +303,10 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
         hh = 0.5 * h
         h6 = h / 6.0
         nstage = NSTAGE
-        for i in range(N):
+        for i in range(i0, i1):
             for a in range(n):
                 x[a] = X[a, i]
+            stopped = False
             for s in range(1, nsub + 1):
                 for st in range(nstage):
                     if st == 0:
@@ -305,11 +332,11 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                         elif v < blo[a] or v > bhi[a]:
                             outside = True
                     if outside and mode == 2:
-                        info[0] = i
-                        info[1] = s0 + s
+                        ostep[i] = s0 + s
                         for a in range(n):
-                            bad_state[a] = xs[a]
-                        return
+                            ostate[a, i] = xs[a]
+                        stopped = True
+                        break
                     if (outside and mode == 1) or not finite:
                         for c in range(m):
                             u[c] = np.nan
@@ -358,6 +385,8 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                         rhs(xs, u, p, k3)
                     else:
                         rhs(xs, u, p, k4)
+                if stopped:
+                    break
                 if NSTAGE == 1:
                     for a in range(n):
                         x[a] = x[a] + h * k1[a]
@@ -382,8 +411,9 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                     r = s // every - 1
                     for a in range(n):
                         out[a, i, r] = x[a]  # (n, N, K): a trajectory's run is contiguous
-            for a in range(n):
-                X[a, i] = x[a]
+            if not stopped:
+                for a in range(n):
+                    X[a, i] = x[a]
 
     return kernel
 
@@ -391,12 +421,32 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
 _KERNELS: dict[tuple[int, bool], Any] = {}
 
 
-def _fused(*args: Any) -> None:
-    """Run the fused kernel for the state dimension of ``args[2]`` (compiled once per n)."""
-    key = (int(args[2].shape[0]), bool(args[7]))
+def _fused(euler: bool, *args: Any) -> Array | None:
+    """Run the fused kernel for the state dimension of ``args[2]`` (compiled once per n and
+    integrator) on all the columns of ``X``, in tasks on :func:`_threads` threads.
+
+    ``args`` are the kernel's up to ``bad``. Returns the stage state of the first
+    trajectory, by index, that left the grid with ``mode`` 2 (the one a serial loop meets
+    first), or None.
+    """
+    X = args[2]
+    key = (int(X.shape[0]), bool(euler))
     if key not in _KERNELS:
         _KERNELS[key] = _make_fused(*key)
-    _KERNELS[key](*args)
+    kernel = _KERNELS[key]
+    N = int(X.shape[1])
+    ostep = np.full(N, -1, dtype=np.int64)
+    ostate = np.empty((int(X.shape[0]), N))
+    T = _threads(N)
+    if T == 1:
+        kernel(*args, ostep, ostate, 0, N)
+    else:
+        kernel(*args, ostep, ostate, 0, 0)  # compile here, not in a worker
+        ntask = min(4 * T, N // TASK_TRAJECTORIES)
+        cut = [N * j // ntask for j in range(ntask + 1)]
+        run_tasks(lambda j: kernel(*args, ostep, ostate, cut[j], cut[j + 1]), ntask, T)
+    hit = np.flatnonzero(ostep >= 0)
+    return ostate[:, hit[0]].copy() if hit.size else None
 
 
 def _grid_wrap(wrap: Any) -> Grid | None:
@@ -492,22 +542,20 @@ class _Stepper:
 
     def _run_kernel(self, nsub: int, every: int, out: Array) -> None:
         bad = np.full(self.N, -1, dtype=np.int64)
-        info = np.full(2, -1, dtype=np.int64)
-        bad_state = np.zeros(self.n)
         table, lo, dx, shape, strides, per = self.kc
         wrap_on, wlo, wL, wper = self.wk
         s0 = self.j * self.substeps + self._sub
         try:
-            _fused(self.rhs, self.p, self.x, s0, nsub, self.substeps, self.h,
-                   self.method == "euler", table, lo, dx, shape, strides, per,
-                   self.pbounds[0], self.pbounds[1], self.mode, wrap_on, wlo, wL, wper, every,
-                   out, bad, info, bad_state)
+            bad_state = _fused(self.method == "euler", self.rhs, self.p, self.x, s0, nsub,
+                               self.substeps, self.h, table, lo, dx, shape, strides, per,
+                               self.pbounds[0], self.pbounds[1], self.mode, wrap_on, wlo, wL,
+                               wper, every, out, bad)
         except numba.core.errors.TypingError as err:
             raise TypeError(
                 "`compiled` rhs could not be called as rhs(x (n,), u (m,), p, out (n,)): "
                 f"{str(err).splitlines()[0]}"
             ) from err
-        if info[0] >= 0:
+        if bad_state is not None:
             self.policy(bad_state)  # raises GridPolicy's own message (outside='raise')
             raise ValueError(f"GridPolicy: the state {bad_state} is outside the grid")
         if np.any(bad >= 0):
