@@ -8,6 +8,9 @@ so its peak RSS is its own:
 - ``B/node`` is the child's peak RSS (``VmHWM``) over the solve, divided by the nodes;
 - ``+B/node`` is that peak minus the RSS just before ``solve_hjb`` (interpreter,
   libraries, compiled kernels, the danger mask), divided by the nodes;
+- ``priv B/node`` is that peak minus the file-backed resident pages (``RssFile`` after the
+  solve: the shared libraries' code, numba's LLVM above all, shared with other processes
+  and not allocated by the solve), divided by the nodes: the process's private memory;
 - ``lin B/node`` is the tracemalloc peak of one policy evaluation alone (stencil
   assembly, ILU(0) set-up, Krylov vectors) on the final policy's drift: the linear
   solver's own tables.

@@ -236,7 +236,8 @@ def scaling_case(shape: tuple[int, ...], *, sigma: float = 1e4) -> dict[str, Any
     dict
         ``grid, nodes, assembly_s, linear_s, improvement_s, total_s, pi_iterations,
         krylov_total, krylov_last, converged, peak_rss_bytes, base_rss_bytes, b_per_node,
-        added_b_per_node, linear_b_per_node, improvement``.
+        added_b_per_node, file_rss_bytes, private_b_per_node, linear_b_per_node,
+        improvement``.
     """
     import gc
     import tracemalloc
@@ -265,6 +266,9 @@ def scaling_case(shape: tuple[int, ...], *, sigma: float = 1e4) -> dict[str, Any
         base = _proc_status_kb("VmHWM") * 1024
     sol = solve_hjb(grid, sigma=sigma, danger=danger, settings=settings, **kw)
     peak = _proc_status_kb("VmHWM") * 1024
+    # file-backed resident pages (the shared libraries' code: numba's LLVM, SciPy, ...):
+    # shared with other processes and dropped by the kernel under pressure, not allocated
+    file_rss = _proc_status_kb("RssFile") * 1024
     N = grid.size
     # the linear solver alone, on the last policy: tracemalloc sees numpy's allocations
     x = grid.points()
@@ -293,6 +297,8 @@ def scaling_case(shape: tuple[int, ...], *, sigma: float = 1e4) -> dict[str, Any
         "base_rss_bytes": base,
         "b_per_node": peak / N,
         "added_b_per_node": (peak - base) / N,
+        "file_rss_bytes": file_rss,
+        "private_b_per_node": (peak - file_rss) / N,
         "linear_b_per_node": lin_peak / N,
         "improvement": sol.improvement,
     }
@@ -305,7 +311,7 @@ def format_scaling(rows: list[dict[str, Any]], *, header: bool = True) -> str:
         lines.append(
             f"{'grid':<14} {'nodes':>10} {'assembly':>9} {'linear':>8} {'improve':>8} "
             f"{'total':>8} {'PI':>3} {'Krylov':>7} {'last':>5} {'peak GB':>8} {'B/node':>7} "
-            f"{'+B/node':>8} {'lin B/node':>10}"
+            f"{'+B/node':>8} {'priv B/node':>11} {'lin B/node':>10}"
         )
     for r in rows:
         if "error" in r:
@@ -316,7 +322,7 @@ def format_scaling(rows: list[dict[str, Any]], *, header: bool = True) -> str:
             f"{r['improvement_s']:>7.2f}s {r['total_s']:>7.2f}s {r['pi_iterations']:>3} "
             f"{r['krylov_total']:>7} {r['krylov_last']:>5} {r['peak_rss_bytes'] / 1e9:>8.2f} "
             f"{r['b_per_node']:>7.0f} {r['added_b_per_node']:>8.0f} "
-            f"{r['linear_b_per_node']:>10.0f}"
+            f"{r['private_b_per_node']:>11.0f} {r['linear_b_per_node']:>10.0f}"
             + ("" if r["converged"] else "  NOT converged")
         )
     return "\n".join(lines)
