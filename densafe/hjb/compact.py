@@ -47,7 +47,6 @@ from densafe.hjb.linsolve import (
     _FM,
     SplitILU,
     StencilSystem,
-    _dot,
     _reflect_vector,
     _reflection_maps,
     _reflection_score,
@@ -227,16 +226,25 @@ def _c_lower(H, dinv, st, b, y):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True, fastmath=_FM)
 def _c_upper(H, dinv, st, z, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Uh)^{-1} z``, ``Uh = -D~^{-1} max(H, 0)`` (backward sweep)."""
+    """``y = (I + Uh)^{-1} z``, ``Uh = -D~^{-1} max(H, 0)`` (backward sweep; the rows more
+    than ``s_0`` from the end skip the bounds tests). Also Eisenstat's first sweep."""
     N, nd = H.shape
     last = nd - 1
+    lo = N - st[0] if N > st[0] else 0
     prev = 0.0
-    for i in range(N - 1, -1, -1):
+    for i in range(N - 1, lo - 1, -1):
         s = 0.0
         for a in range(last):
             j = i + st[a]
             if j < N:
                 s += max(H[i, a], 0.0) * y[j]
+        di = dinv[i]
+        prev = (z[i] + di * s) + (di * max(H[i, last], 0.0)) * prev
+        y[i] = prev
+    for i in range(lo - 1, -1, -1):
+        s = 0.0
+        for a in range(last):
+            s += max(H[i, a], 0.0) * y[i + st[a]]
         di = dinv[i]
         prev = (z[i] + di * s) + (di * max(H[i, last], 0.0)) * prev
         y[i] = prev
@@ -270,24 +278,7 @@ def _c_eisenstat(H, diag, dinv, st, wr, wc, wv, v, t, y, out):  # type: ignore[n
     N, nd = H.shape
     last = nd - 1
     s0 = st[0]
-    lo = N - s0 if N > s0 else 0
-    prev = 0.0
-    for i in range(N - 1, lo - 1, -1):
-        s = 0.0
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s += max(H[i, a], 0.0) * t[j]
-        di = dinv[i]
-        prev = (v[i] + di * s) + (di * max(H[i, last], 0.0)) * prev
-        t[i] = prev
-    for i in range(lo - 1, -1, -1):
-        s = 0.0
-        for a in range(last):
-            s += max(H[i, a], 0.0) * t[i + st[a]]
-        di = dinv[i]
-        prev = (v[i] + di * s) + (di * max(H[i, last], 0.0)) * prev
-        t[i] = prev
+    _c_upper(H, dinv, st, v, t)
     ne = wr.shape[0]
     e = 0
     m = s0 if s0 < N else N
@@ -473,10 +464,6 @@ class UpwindSystem(StencilSystem):
                         x, b, np.empty_like(x))
         out: Array = _reflect_vector(r, self.shape, fl)
         return out
-
-    def residual_norm(self, x: Array, b: Array) -> float:
-        r = self.residual(x, b)
-        return float(np.sqrt(_dot(r, r)))
 
     def matvec(self, x: Array) -> Array:
         """``M @ x`` from the compact tables."""

@@ -699,8 +699,8 @@ class SplitILU(Protocol):
     """ILU(0) ``M = (D~ + L) D~^{-1} (D~ + U)`` of a system in a reflected node order, as
     Eisenstat's trick uses it. Every vector is in that order (``flips``).
 
-    Implemented by the slot-table factors here (:class:`_TableILU`) and by the compact
-    upwind system (:class:`densafe.hjb.compact.UpwindSystem`).
+    Implemented by the slot-table factors here (:class:`_TableILU`) and by those of the
+    compact upwind system (:class:`densafe.hjb.compact.UpwindSystem`).
     """
 
     flips: tuple[bool, ...]
@@ -1451,9 +1451,7 @@ def solve_linear(
     else:
         x, its, hist, true = _solve_jacobi(system, b, x0, tol, st.maxiter, st.divtol, method)
     t2 = time.perf_counter()
-    # each solver ends on a true residual of its x; recomputed only where it did not
-    res = true if true is not None else (system.residual_norm(x, b) / bnorm if bnorm > 0
-                                         else 0.0)
+    res = true  # each solver ends on the true relative residual of its x
     if not np.isfinite(res):
         raise LinearSolverError(method, its, res, "non-finite solution")
     return x, info(method, its, res, t1 - t0, t2 - t1, hist)
@@ -1468,7 +1466,7 @@ def _solve_right(
     maxiter: int,
     divtol: float,
     name: str,
-) -> tuple[Array, int, list[float], float | None]:
+) -> tuple[Array, int, list[float], float]:
     """BiCGSTAB on the right-preconditioned ``A M^{-1} y = r0``, ``x = x0 + M^{-1} y``.
 
     Its residual is the true one in exact arithmetic; the true residual is checked at the
@@ -1506,7 +1504,7 @@ def _solve_right(
         true = float(np.sqrt(_dot(r, r))) / bnorm
         if not np.isfinite(true):
             raise LinearSolverError(name, its_total, true, "non-finite true residual")
-    return x, its_total, hist, float(np.sqrt(_dot(r, r))) / bnorm  # r is x's residual
+    return x, its_total, hist, float(np.sqrt(_dot(r, r))) / bnorm  # r is b - M x
 
 
 def _solve_jacobi(
@@ -1517,7 +1515,7 @@ def _solve_jacobi(
     maxiter: int,
     divtol: float,
     name: str,
-) -> tuple[Array, int, list[float], float | None]:
+) -> tuple[Array, int, list[float], float]:
     """BiCGSTAB on ``A D^{-1} y = b``, ``x = D^{-1} y``.
 
     Its residual is the true one in exact arithmetic; the recurrence drifts from it in
@@ -1542,7 +1540,7 @@ def _solve_jacobi(
     y = None if x0 is None else x0 * d
     target = rtol
     its_total = 0
-    true: float | None = None
+    true = np.inf
     hist: list[float] = []
     x = np.zeros_like(b)
     for _ in range(8):
@@ -1570,7 +1568,7 @@ def _solve_eisenstat(
     maxiter: int,
     divtol: float,
     name: str,
-) -> tuple[Array, int, list[float], float | None]:
+) -> tuple[Array, int, list[float], float]:
     """BiCGSTAB on the split ILU(0)-preconditioned system, applied by Eisenstat's trick.
 
     In the reflected order, solves ``(I+Lh)^{-1} D~^{-1} A (I+Uh)^{-1} y =
@@ -1592,7 +1590,7 @@ def _solve_eisenstat(
 
     target = rtol
     its_total = 0
-    true: float | None = None
+    true = np.inf
     hist: list[float] = []
     x: Array | None = None
     for _ in range(8):
