@@ -188,9 +188,13 @@ class Grid:
             s *= n
         return tuple(reversed(out))
 
-    def points(self) -> NDArray[np.float64]:
-        """All node coordinates, shape ``(n, *shape)`` (the layout dynamics functions take)."""
-        return np.stack(np.meshgrid(*self.axes, indexing="ij"), axis=0)
+    def points(self, rows: slice | None = None) -> NDArray[np.float64]:
+        """All node coordinates, shape ``(n, *shape)`` (the layout dynamics functions take);
+        with ``rows``, only the nodes of that slice of axis 0, ``(n, len, *shape[1:])``."""
+        axes = self.axes
+        if rows is not None:
+            axes = (axes[0][rows],) + axes[1:]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=0)
 
     def contains(self, x: ArrayLike) -> NDArray[np.bool_]:
         """Whether states ``x`` (shape ``(n, ...)``) lie in the closed box.

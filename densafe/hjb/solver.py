@@ -325,7 +325,7 @@ def _check_kappa(kappa: float) -> float:
 
 
 def _eval_fields(
-    grid: Grid, x: Array, dynamics: Dynamics, cost: Cost, u: Array, start: int = 0
+    x: Array, dynamics: Dynamics, cost: Cost, u: Array, start: int = 0
 ) -> tuple[Array, Array]:
     """``F(x, u)`` and ``C(x, u)`` on a batch of nodes, checked; ``start`` is the batch's
     first index along axis 0 (for the node named in an error)."""
@@ -371,12 +371,6 @@ def _slabs(grid: Grid, pointwise: bool) -> list[slice]:
     return [slice(i, min(i + step, n0)) for i in range(0, n0, step)]
 
 
-def _slab_points(grid: Grid, sl: slice) -> Array:
-    """Node coordinates of the slab ``sl`` of axis 0, ``(n, len, *shape[1:])``."""
-    axes = grid.axes
-    return np.stack(np.meshgrid(axes[0][sl], *axes[1:], indexing="ij"), axis=0)
-
-
 def _closed_loop(
     grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array
 ) -> Array:
@@ -385,7 +379,7 @@ def _closed_loop(
     node coordinates never take more than a slab's memory."""
     f = np.empty((grid.ndim,) + grid.shape)
     for sl in _slabs(grid, _pointwise(dynamics, cost)):
-        fs, cs = _eval_fields(grid, _slab_points(grid, sl), dynamics, cost,
+        fs, cs = _eval_fields(grid.points(sl), dynamics, cost,
                               np.ascontiguousarray(u[:, sl]), sl.start)
         f[:, sl] = fs
         np.add(cs, pen[sl], out=rhs[sl])
@@ -406,7 +400,7 @@ def _typed_model(grid: Grid, dynamics: ControlAffine, cost: QuadraticCost, lo: A
     R = np.empty((m * m,) + grid.shape)
     origin = None
     for sl in _slabs(grid, True):
-        mod = AffineQuadraticModel.from_typed(_slab_points(grid, sl), dynamics, cost, lo, hi)
+        mod = AffineQuadraticModel.from_typed(grid.points(sl), dynamics, cost, lo, hi)
         b = mod.shape
         a[:, sl] = mod.a.reshape((n,) + b)
         G[:, sl] = mod.G.reshape((n * m,) + b)
@@ -739,7 +733,7 @@ def solve_hjb(
     probe = np.broadcast_to(np.clip(0.0, lo, hi).reshape((m,) + (1,) * grid.ndim),
                             (m,) + grid.shape)
     for sl in _slabs(grid, _pointwise(dynamics, cost)):
-        _eval_fields(grid, _slab_points(grid, sl), dynamics, cost,
+        _eval_fields(grid.points(sl), dynamics, cost,
                      np.ascontiguousarray(probe[:, sl]), sl.start)
     levels: list[dict[str, Any]] = []
     t_coarse = 0.0
