@@ -7,6 +7,7 @@ import tracemalloc
 import numba
 import numpy as np
 import pytest
+from pendulum_case import GRID, TABLE, F, P, rhs, slab, x0_of
 
 from densafe.density import (
     RolloutError,
@@ -22,41 +23,14 @@ from densafe.policy import GridPolicy
 from densafe.problem import ControlAffine
 from densafe.supply import Gaussian
 
-# x1' = x2, x2' = -sin(x1) - 0.2 x2 + u on a grid with a periodic angle axis; the policy is a
-# nonlinear table (multilinear in between), so the engines' interpolation is exercised
-GRID = Grid([-np.pi, -3.0], [np.pi, 3.0], (24, 19), periodic=[True, False])
-TABLE = (np.sin(GRID.points()[0]) * 0.8 - 0.5 * np.tanh(GRID.points()[1]))[None]
-
-
-def F(x, u):
-    return np.stack([x[1], -np.sin(x[0]) - 0.2 * x[1] + u[0]])
-
-
-@numba.njit(cache=True)
-def rhs(x, u, p, out):
-    out[0] = x[1]
-    out[1] = -np.sin(x[0]) - p[0] * x[1] + u[0]
-
-
-P = np.array([0.2])
-
-
-def _x0(N, seed=0):
-    rng = np.random.default_rng(seed)
-    return np.stack([rng.uniform(-3, 3, N), rng.uniform(-2, 2, N)])
-
-
-def _slab(x):
-    return (x[1] > 1.1) & (x[1] < 1.15)
-
 
 @pytest.mark.parametrize("method", ["rk4", "euler"])
 def test_fused_engines_equal_the_generic_engine_bit_for_bit(method):
     pol = GridPolicy(GRID, TABLE)
     f = closed_loop(F, pol, compiled=(rhs, P))
-    x0 = _x0(37)
+    x0 = x0_of(37)
     kw = dict(t_s=0.05, n_steps=40, substeps=3, method=method, record_every=4, wrap=GRID.wrap,
-              danger=_slab)
+              danger=slab)
     ref = rollout(f, x0, engine="generic", **kw)
     assert ref.entered_danger.any() and not ref.entered_danger.all()
     for eng in ("buffered", "compiled"):
@@ -74,9 +48,9 @@ def test_compiled_engine_refusals_and_errors_match_the_generic_engine():
     pol = GridPolicy(GRID, TABLE)
     f = closed_loop(F, pol, compiled=(rhs, P))
     with pytest.raises(ValueError, match="engine"):
-        rollout(closed_loop(F, pol), _x0(3), t_s=0.1, n_steps=2, engine="compiled")
+        rollout(closed_loop(F, pol), x0_of(3), t_s=0.1, n_steps=2, engine="compiled")
     with pytest.raises(ValueError, match="engine"):
-        rollout(f, _x0(3), t_s=0.1, n_steps=2, wrap=lambda x: x, engine="compiled")
+        rollout(f, x0_of(3), t_s=0.1, n_steps=2, wrap=lambda x: x, engine="compiled")
     with pytest.raises(TypeError, match="compiled"):
         closed_loop(F, pol, compiled=(lambda x, u, p, o: None, P))
 
@@ -124,7 +98,7 @@ def _in_memory_kde(f, x0, h, M, t_s, kappa, total, wrap):
 def test_streamed_kde_equals_the_in_memory_kde(bandwidth):
     pol = GridPolicy(GRID, TABLE)
     sup = Gaussian([0.5, 0.0], 0.3)
-    x0 = _x0(300, 1)
+    x0 = x0_of(300, 1)
     M, t_s, kappa = 150, 0.02, 1.0  # several blocks of 32 steps
     rho0, out0, h0 = _in_memory_kde(closed_loop(F, pol), x0, bandwidth, M, t_s, kappa,
                                     sup.total, GRID.wrap)
@@ -145,7 +119,7 @@ def test_pilot_too_large_to_hold_uses_streamed_moments_for_the_bandwidth():
     two-pass pilot gives the same bandwidth from streamed moments (to rounding)."""
     pol = GridPolicy(GRID, TABLE)
     sup = Gaussian([0.5, 0.0], 0.3)
-    x0 = _x0(6, 2)
+    x0 = x0_of(6, 2)
     M, t_s, kappa = 100, 0.02, 1.0
     rho0, _, h0 = _in_memory_kde(closed_loop(F, pol), x0, None, M, t_s, kappa, sup.total,
                                  GRID.wrap)
@@ -160,11 +134,11 @@ def test_pilot_too_large_to_hold_uses_streamed_moments_for_the_bandwidth():
 def test_streamed_kde_counts_danger_like_the_rollout():
     pol = GridPolicy(GRID, TABLE)
     sup = Gaussian([0.5, 0.0], 0.3)
-    x0 = _x0(200, 3)
+    x0 = x0_of(200, 3)
     ro = rollout(closed_loop(F, pol), x0, t_s=0.02, n_steps=120, substeps=2, wrap=GRID.wrap,
-                 danger=_slab, engine="generic")
+                 danger=slab, engine="generic")
     r = density_kde(GRID, F, pol, sup, 1.0, x0=x0, t_s=0.02, n_steps=120, substeps=2,
-                    bandwidth=0.4, danger=_slab, compiled=(rhs, P), max_chunk_bytes=3e5)
+                    bandwidth=0.4, danger=slab, compiled=(rhs, P), max_chunk_bytes=3e5)
     assert r.n_danger_trajectories == ro.n_danger > 0
     hit = np.flatnonzero(ro.entered_danger)[:10]
     assert r.info["danger_trajectories"] == [(int(i), float(ro.first_danger_time[i]))
@@ -182,7 +156,7 @@ def _peak(fn):
 def test_kde_and_rollout_memory_do_not_grow_with_the_horizon():
     pol = GridPolicy(GRID, TABLE)
     sup = Gaussian([0.5, 0.0], 0.3)
-    x0 = _x0(2000, 4)
+    x0 = x0_of(2000, 4)
     f = closed_loop(F, pol, compiled=(rhs, P))
     peaks = {}
     for M in (100, 1600):
@@ -208,9 +182,9 @@ def test_absurd_sizes_are_refused_at_once_with_the_estimate():
         density_kde(GRID, F, pol, sup, 1.0, n_trajectories=10, t_s=1e-12)
     f = closed_loop(F, pol)
     with pytest.raises(ValueError, match=r"`n_steps` = 1000000000.*time steps"):
-        rollout(f, _x0(3), t_s=0.01, n_steps=10**9, record_every=10**9)
+        rollout(f, x0_of(3), t_s=0.01, n_steps=10**9, record_every=10**9)
     with pytest.raises(MemoryError, match=r"rollout: recording 40000001 states.*needs about"):
-        rollout(f, _x0(1000), t_s=0.01, n_steps=4 * 10**7)
+        rollout(f, x0_of(1000), t_s=0.01, n_steps=4 * 10**7)
     assert time.perf_counter() - t0 < 2.0  # refused, not attempted
 
 
@@ -221,14 +195,14 @@ def test_compiled_rhs_must_be_callable_as_documented():
 
     f = closed_loop(F, GridPolicy(GRID, TABLE), compiled=(wrong, P))
     with pytest.raises(TypeError, match="rhs"):
-        rollout(f, _x0(2), t_s=0.1, n_steps=2)
+        rollout(f, x0_of(2), t_s=0.1, n_steps=2)
 
 
 def test_control_affine_dynamics_take_the_buffered_engine():
     dyn = ControlAffine.linear([[0.0, 1.0], [-1.0, -0.3]], [[0.0], [1.0]])
     g = Grid([-2, -2], [2, 2], (9, 9))
     pol = GridPolicy(g, -(np.array([0.0, 0.7])[:, None, None] * g.points()).sum(axis=0)[None])
-    x0 = _x0(5)[:, :5] * 0.5
+    x0 = x0_of(5)[:, :5] * 0.5
     r = rollout(closed_loop(dyn, pol), x0, t_s=0.05, n_steps=30)
     ref = rollout(closed_loop(dyn, pol), x0, t_s=0.05, n_steps=30, engine="generic")
     assert r.engine == "buffered"

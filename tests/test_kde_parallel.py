@@ -3,7 +3,6 @@ field and outflow, whatever the slabs and the thread count."""
 
 import importlib
 
-import numba
 import numpy as np
 import pytest
 
@@ -11,17 +10,6 @@ from densafe.density import kde_on_grid, kde_scatter
 from densafe.grid import Grid
 
 K = importlib.import_module("densafe.density.kde")
-
-
-@pytest.fixture
-def threads(monkeypatch):
-    """Set the thread count the scatter reads (``numba.get_num_threads()``), beyond the
-    machine's cores too (the threads are Python threads)."""
-
-    def set_count(t):
-        monkeypatch.setattr(numba, "get_num_threads", lambda: t)
-
-    return set_count
 
 
 def _case(ndim, periodic0, seed=0, S=3000):

@@ -6,6 +6,7 @@ import importlib
 import numba
 import numpy as np
 import pytest
+from pendulum_case import GRID, TABLE, F, P, rhs, slab, x0_of
 
 from densafe.density import RolloutError, closed_loop, rollout
 from densafe.grid import Grid
@@ -14,54 +15,18 @@ from densafe.policy import GridPolicy
 R = importlib.import_module("densafe.density.rollout")  # the module (the package exports
 # the function `rollout` under the same name)
 
-GRID = Grid([-np.pi, -3.0], [np.pi, 3.0], (24, 19), periodic=[True, False])
-TABLE = (np.sin(GRID.points()[0]) * 0.8 - 0.5 * np.tanh(GRID.points()[1]))[None]
-
-
-def F(x, u):
-    return np.stack([x[1], -np.sin(x[0]) - 0.2 * x[1] + u[0]])
-
-
-@numba.njit(cache=True)
-def rhs(x, u, p, out):
-    out[0] = x[1]
-    out[1] = -np.sin(x[0]) - p[0] * x[1] + u[0]
-
-
-P = np.array([0.2])
-
-
-@pytest.fixture
-def threads(monkeypatch):
-    """Set the thread count the engine reads (``numba.get_num_threads()``), beyond the
-    machine's cores too (the threads are Python threads)."""
-
-    def set_count(t):
-        monkeypatch.setattr(numba, "get_num_threads", lambda: t)
-
-    return set_count
-
-
-def _x0(N, seed=0):
-    rng = np.random.default_rng(seed)
-    return np.stack([rng.uniform(-3, 3, N), rng.uniform(-2, 2, N)])
-
-
-def _slab(x):
-    return (x[1] > 1.1) & (x[1] < 1.15)
-
 
 @pytest.mark.parametrize("method", ["rk4", "euler"])
 def test_parallel_rollout_equals_the_serial_rollout_bit_for_bit(method, monkeypatch, threads):
     f = closed_loop(F, GridPolicy(GRID, TABLE), compiled=(rhs, P))
     N = 5 * R.TASK_TRAJECTORIES + 5  # up to five threads, ranges of unequal length
-    x0 = _x0(N)
+    x0 = x0_of(N)
     kw = dict(t_s=0.05, n_steps=70, substeps=3, method=method, record_every=4,
               wrap=GRID.wrap, engine="compiled")
     monkeypatch.setattr(R, "PARALLEL", None)
     threads(1)
     ref = rollout(f, x0, **kw)
-    ref_d = rollout(f, x0, danger=_slab, **kw)  # the danger test's blocked path
+    ref_d = rollout(f, x0, danger=slab, **kw)  # the danger test's blocked path
     assert ref_d.entered_danger.any() and not ref_d.entered_danger.all()
     gen = rollout(f, x0, **{**kw, "engine": "generic"})
     np.testing.assert_array_equal(ref.states, gen.states)
@@ -79,7 +44,7 @@ def test_parallel_rollout_equals_the_serial_rollout_bit_for_bit(method, monkeypa
         r = rollout(f, x0, **kw)
         assert used and set(used) == {t}  # the kernel ran on that many threads
         np.testing.assert_array_equal(r.states, ref.states)
-        rd = rollout(f, x0, danger=_slab, **kw)
+        rd = rollout(f, x0, danger=slab, **kw)
         np.testing.assert_array_equal(rd.states, ref_d.states)
         np.testing.assert_array_equal(rd.entered_danger, ref_d.entered_danger)
         np.testing.assert_array_equal(rd.first_danger_time, ref_d.first_danger_time)
