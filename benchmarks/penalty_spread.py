@@ -9,7 +9,11 @@ horizon (RK4 at the verification step), in the grid's box and at least two KDE b
 (per axis, on the grid: the danger-node mask dilated by ``ceil(2 h_k / dx_k)`` cells) from
 the danger nodes. There the constrained and the unconstrained problems agree, so the exact
 u* is u0. The table gives the far nodes and the share of them where ``|u* - clip(u0)|`` is
-below 1% of the input range on every input, with the median and worst deviation.
+below 1% of the input range on every input, with the median and worst deviation; then how
+many far nodes lie in the nominal region (:func:`densafe.engine.nominal_region`, the
+Dirichlet data ``V = 0, u* = u0`` that ``synthesis.nominal_region`` gives the primal, where
+the share is 100% by construction) and the share among the far nodes outside it, which
+the scheme alone decides.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 from scipy import ndimage
 
 from densafe import load_policy, solve_hjb
+from densafe.engine import nominal_region
 from densafe.scenario import load_scenario
 
 
@@ -75,14 +80,20 @@ def far_share(spec: str, run_dir: str, overrides: list[str]) -> dict[str, float]
     ref = np.clip(np.asarray(u0(pts), float).reshape(len(lo), -1), lo[:, None], hi[:, None])
     free = solve_hjb(grid, dynamics=prob.dynamics, cost=prob.cost, kappa=prob.kappa,
                      u_lo=prob.u_lo, u_hi=prob.u_hi)
+    region = nominal_region(prob, grid, danger, 2 * h)
+    inside = np.zeros(grid.size, bool) if region is None else region.ravel()
     out: dict[str, float] = {"nodes": grid.size, "far": int(far.sum()),
-                             "min_V0": float(free.value.min())}
+                             "min_V0": float(free.value.min()),
+                             "far_known": int((far & inside).sum())}
     for key, table in (("", pol.table), ("free_", free.policy)):
         t = np.asarray(table, float).reshape(len(lo), -1)
         dev = np.max(np.abs(t - ref) / (hi - lo)[:, None], axis=0)[far]
         out[key + "share"] = float(np.mean(dev < 0.01)) if dev.size else math.nan
         out[key + "median"] = float(np.median(dev)) if dev.size else math.nan
         out[key + "worst"] = float(dev.max()) if dev.size else math.nan
+    t = np.asarray(pol.table, float).reshape(len(lo), -1)
+    dev = np.max(np.abs(t - ref) / (hi - lo)[:, None], axis=0)[far & ~inside]
+    out["outside_share"] = float(np.mean(dev < 0.01)) if dev.size else math.nan
     return out
 
 
@@ -96,14 +107,15 @@ def main() -> None:
         ap.error("give SCENARIO RUN_DIR pairs")
     print("| scenario | nodes | far nodes | u* = u0 (within 1% of the range) | "
           "median deviation | worst | sigma = 0: u* = u0 | median | worst | min V at "
-          "sigma = 0 |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "sigma = 0 | far nodes in the nominal region | u* = u0 at the far nodes outside it |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for spec, d in zip(args.pairs[::2], args.pairs[1::2], strict=True):
         r = far_share(spec, d, args.overrides)
         print(f"| {spec} | {r['nodes']} | {r['far']} | {100 * r['share']:.1f}% | "
               f"{100 * r['median']:.2f}% | {100 * r['worst']:.1f}% | "
               f"{100 * r['free_share']:.1f}% | {100 * r['free_median']:.2f}% | "
-              f"{100 * r['free_worst']:.1f}% | {r['min_V0']:.3g} |", flush=True)
+              f"{100 * r['free_worst']:.1f}% | {r['min_V0']:.3g} | {r['far_known']} | "
+              f"{100 * r['outside_share']:.1f}% |", flush=True)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,8 @@ from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
 from densafe.supply import as_generator
 
-__all__ = ["Engine", "SerialEngine", "Primal", "Dual", "DensityMethod", "DENSITY_METHODS",
+__all__ = ["Engine", "SerialEngine", "nominal_region", "Primal", "Dual", "DensityMethod",
+           "DENSITY_METHODS",
            "density_method", "trajectory_check", "check_sampling_before_start",
            "auto_sampling_interval", "max_node_speed", "input_candidates"]
 
@@ -142,13 +143,27 @@ class SerialEngine(Engine):
         self.danger = problem.danger_mask(grid)
         self.phi = problem.supply.on_grid(grid)
         self.x = grid.points()
+        self.known: NDArray[np.bool_] | None = None
+        self.known_policy: Array | None = None
+
+    def set_known(self, region: NDArray[np.bool_]) -> None:
+        """Solve with ``region`` as a Dirichlet region where ``V = 0`` and ``u = u0``
+        (:func:`nominal_region`)."""
+        p = self.problem
+        u0 = p.cost.reference  # type: ignore[attr-defined]
+        m = p.u_lo.size
+        u = np.asarray(u0(self.x), dtype=float).reshape((m,) + self.grid.shape)
+        bshape = (m,) + (1,) * self.grid.ndim
+        self.known = region
+        self.known_policy = np.clip(u, p.u_lo.reshape(bshape), p.u_hi.reshape(bshape))
 
     def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Primal:
         p = self.problem
         sol = solve_hjb(self.grid, dynamics=p.dynamics, cost=p.cost, kappa=p.kappa,
                         u_lo=p.u_lo, u_hi=p.u_hi, sigma=penalty, danger=penalty_set,
-                        initial_value=value, initial_policy=policy, settings=self.hjb_settings)
+                        initial_value=value, initial_policy=policy, settings=self.hjb_settings,
+                        known=self.known, known_policy=self.known_policy)
         res = float(sol.residual_history[-1]) if sol.residual_history else None
         return Primal(sol.value, sol.policy, sol.iterations, bool(sol.converged),
                       bool(sol.linear_converged), res, sol.message)
@@ -162,7 +177,16 @@ class SerialEngine(Engine):
         return self._density(policy, "kde", options)
 
     def adjoint(self, policy: Array, options: dict[str, Any]) -> DensityResult:
-        return self._density(policy, "adjoint", options)
+        if self.known is None or options.get("scheme", "upwind") != "upwind":
+            return self._density(policy, "adjoint", options)
+        # the exact transpose of the primal's chain: no drift on the Dirichlet rows (the
+        # mass that reaches the region stays there, decaying at kappa; u0 would keep it
+        # away from X_d), so <phi_+, V> = <rho, C_u + penalty> holds to the solve
+        p = self.problem
+        drift = np.asarray(p.dynamics(self.x, policy), dtype=float)
+        drift[:, self.known] = 0.0
+        return stationary_density(self.grid, drift, None, p.supply, p.kappa,
+                                  method="adjoint", **options)
 
     def characteristics(self, policy: Array, options: dict[str, Any]) -> DensityResult:
         return self._density(policy, "characteristics", options)
@@ -235,6 +259,99 @@ def check_sampling_before_start(problem: SafeControlProblem, grid: Grid, t_s: fl
 
 
 
+# ------------------------------------------------------------------ where u0 is optimal
+def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bool_],
+                   margin: Any, *, tail: float = 1e-3,
+                   cost_tol: float = 1e-12) -> NDArray[np.bool_] | None:
+    """The nodes from which the nominal controller is exactly optimal, at zero cost.
+
+    The cost (26) is ``|u - u0|^2 >= 0`` and the penalty ``>= 0``, so wherever the closed
+    loop of ``u0`` itself runs at zero running cost (``u0`` inside the input box, no state
+    cost) and never comes within ``margin`` of the penalty, ``V = 0`` and ``u* = u0``
+    solve the continuous problem. The upwind chain does not see this: its jumps carry the
+    cost of the nodes where ``u0`` saturates to every node (the Segway's discrete ``V``
+    is at least 2.08 everywhere with no penalty at all), and the gradient of that
+    diffused cost bends ``u*`` away from ``u0`` far from ``X_d``. These nodes are given to
+    :func:`densafe.solve_hjb` as a Dirichlet region (``known``).
+
+    A node is in the region when RK4 of ``x' = F(x, u0(x))`` from it, with steps of at
+    most half a cell per axis, for the horizon ``T`` with ``exp(-kappa T) = tail``:
+
+    - keeps ``C(x, u0(x)) <= cost_tol`` (``u0`` unsaturated, no state cost);
+    - stays in the grid's box (bounded axes);
+    - keeps every state more than ``margin[k]`` (per axis, plus half a cell for the
+      nearest-node lookup) from every ``danger`` node, and out of ``problem.danger``.
+
+    Beyond ``T`` the value there is at most ``tail`` times the largest value, which is
+    what the Dirichlet value 0 neglects.
+
+    Returns None when the problem has no nominal controller to follow (its cost is not a
+    :class:`~densafe.problem.QuadraticCost` with a ``reference``) or its callables are
+    not typed (batched evaluation is promised only by
+    :class:`~densafe.problem.ControlAffine` / ``QuadraticCost``).
+    """
+    from scipy import ndimage
+
+    from densafe.problem import ControlAffine, QuadraticCost
+
+    cost, dyn = problem.cost, problem.dynamics
+    if not (isinstance(cost, QuadraticCost) and cost.reference is not None
+            and isinstance(dyn, ControlAffine)):
+        return None
+    u0 = cost.reference
+    lo, hi = problem.u_lo[:, None], problem.u_hi[:, None]
+    h = np.broadcast_to(np.asarray(margin, dtype=float), (grid.ndim,))
+    reach = [int(math.ceil(h[k] / grid.spacing[k] + 0.5)) for k in range(grid.ndim)]
+    near = ndimage.maximum_filter(
+        danger.astype(np.uint8), size=[2 * r + 1 for r in reach],
+        mode=["wrap" if p else "constant" for p in grid.periodic], cval=0).astype(bool)
+    x = grid.points().reshape(grid.ndim, -1).copy()
+
+    def closed(xs: Array) -> Array:
+        u = np.clip(np.asarray(u0(xs), dtype=float).reshape(lo.shape[0], -1), lo, hi)
+        return np.asarray(dyn(xs, u), dtype=float)
+
+    f0 = closed(x)
+    rate = float(np.max(np.abs(f0) / grid.spacing[:, None]))
+    if not np.isfinite(rate):
+        return None
+    T = math.log(1.0 / tail) / problem.kappa
+    dt = min(0.5 / rate if rate > 0 else T, T / 50)
+    steps = int(math.ceil(T / dt))
+    alive = np.arange(x.shape[1])
+    glo, ghi = grid.lo[:, None], grid.hi[:, None]
+    bounded = ~np.asarray(grid.periodic, bool)
+
+    def clean(xs: Array) -> NDArray[np.bool_]:
+        u = np.asarray(u0(xs), dtype=float).reshape(lo.shape[0], -1)
+        uc = np.clip(u, lo, hi)
+        ok = np.asarray(cost(xs, uc), dtype=float) <= cost_tol
+        ok &= np.all(np.isfinite(xs), axis=0)
+        if bounded.any():
+            ok &= np.all((xs[bounded] >= glo[bounded]) & (xs[bounded] <= ghi[bounded]), axis=0)
+        ok &= ~near[grid.nearest_index(xs)]
+        ok &= ~np.asarray(problem.danger(xs), dtype=bool)
+        return np.asarray(ok)
+
+    keep = clean(x)
+    alive, x = alive[keep], x[:, keep]
+    for _ in range(steps):
+        if alive.size == 0:
+            break
+        k1 = closed(x)
+        k2 = closed(x + 0.5 * dt * k1)
+        k3 = closed(x + 0.5 * dt * k2)
+        k4 = closed(x + dt * k3)
+        x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if grid.any_periodic:
+            x = grid.wrap(x)
+        keep = clean(x)
+        alive, x = alive[keep], x[:, keep]
+    region = np.zeros(grid.size, bool)
+    region[alive] = True
+    return region.reshape(grid.shape)
+
+
 # ------------------------------------------------------------------ trajectory check
 def trajectory_check(problem: SafeControlProblem, grid: Grid, policy: Array, n: int,
                      seed: int) -> dict[str, Any]:
@@ -293,6 +410,13 @@ class DensityMethod:
 
     def estimate(self, engine: Engine, policy: Array) -> Dual:
         raise NotImplementedError
+
+    def penalty_reach(self, grid: Grid) -> Array | None:
+        """How far (per axis) the primal's penalty and the estimate's danger mass reach
+        from the danger nodes: the margin of :func:`nominal_region` (None: not known
+        yet)."""
+        reach: Array = 3.0 * np.asarray(grid.spacing, dtype=float)
+        return reach
 
     def after_first(self, dual: Dual) -> None:
         """Called after every estimate (KDE: fix the bandwidth chosen on the first)."""
@@ -355,6 +479,10 @@ class KdeMethod(DensityMethod):
         o.setdefault("rng", seed)
         o.setdefault("danger", problem.danger)
         o.setdefault("running_cost", problem.cost)
+
+    def penalty_reach(self, grid: Grid) -> Array | None:
+        h = self.options.get("bandwidth")
+        return None if h is None else 2.0 * np.asarray(h, dtype=float)
 
     def penalty(self, engine: Engine, sigma: Array) -> tuple[Array, NDArray[np.bool_] | None]:
         h = self.options.get("bandwidth")

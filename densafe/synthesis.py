@@ -71,6 +71,7 @@ from densafe.engine import (
     check_sampling_before_start,
     density_method,
     input_candidates,
+    nominal_region,
     trajectory_check,
 )
 from densafe.errors import InvalidArgumentType, InvalidInput
@@ -153,6 +154,13 @@ class SynthesisSettings:
         (``step = "auto"``).
     optimality_solves : int
         HJB solves of the Lagrangian lower bound (:func:`optimality_report`); 0 skips it.
+    nominal_region : bool
+        Give the primal the nodes where ``u0`` is exactly optimal as a Dirichlet region
+        (``V = 0``, ``u* = u0``; :func:`densafe.engine.nominal_region`): the nodes from
+        which ``u0``'s own closed loop runs at zero cost and stays two kernel half-widths
+        (KDE; 3 cells otherwise) from the danger nodes. Without it the upwind scheme's
+        diffusion bends ``u*`` away from ``u0`` there. Serial engine only (the PETSc
+        backend runs without it).
     """
 
     density: str = "kde"
@@ -170,6 +178,7 @@ class SynthesisSettings:
     refine_max: int = 8
     patience: int = 8
     optimality_solves: int = 8
+    nominal_region: bool = True
 
     def __post_init__(self) -> None:
         if self.density not in DENSITY_METHODS:
@@ -185,8 +194,10 @@ class SynthesisSettings:
             positive("eps", self.eps)
         positive("alpha", self.alpha)
         positive("refine_tol", self.refine_tol)
-        if not isinstance(self.refine, bool):
-            raise InvalidInput(f"`refine` must be true or false, got {self.refine!r}")
+        for name in ("refine", "nominal_region"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidInput(f"`{name}` must be true or false, got "
+                                   f"{getattr(self, name)!r}")
         if not (isinstance(self.rho_max, int | float) and math.isfinite(self.rho_max)
                 and self.rho_max >= 0):
             raise InvalidInput(f"`rho_max` must be non-negative and finite, got {self.rho_max!r}")
@@ -825,6 +836,7 @@ class _Run:
     method: DensityMethod
     total_mass: float
     vol: float
+    known_nodes: int | None = None  # the nominal region's nodes, once it is computed
 
 
 def synthesize(
@@ -1005,6 +1017,7 @@ def _iteration(run: _Run, state: LoopState, t_start: float) -> None:
     scale = state.next_scale() if phase == "refine" else None
     sigma_used = state.next_sigma()
     state.seen.append(_digest(sigma_used))
+    _nominal_region(run)
     pen, pen_set = method.penalty(eng, sigma_used)  # step 3: the primal
     sol = eng.solve(pen, pen_set, state.value, state.policy)
     t1 = time.perf_counter()
@@ -1065,6 +1078,22 @@ def _iteration(run: _Run, state: LoopState, t_start: float) -> None:
         _after_refine_probe(run, state, it)
     record["elapsed"] = time.perf_counter() - t_start
     state.history.append(record)
+
+
+def _nominal_region(run: _Run) -> None:
+    """Give the serial engine its Dirichlet region once the penalty's reach is known
+    (KDE: two bandwidths, fixed by the first estimate when not given)."""
+    eng = run.engine
+    if run.known_nodes is not None or not run.st.nominal_region \
+            or not isinstance(eng, SerialEngine):
+        return
+    reach = run.method.penalty_reach(run.grid)
+    if reach is None:
+        return
+    region = nominal_region(run.problem, run.grid, eng.danger, reach)
+    run.known_nodes = 0 if region is None else int(region.sum())
+    if region is not None and region.any():
+        eng.set_known(region)
 
 
 def _cheaper(a: Iterate, b: Iterate) -> bool:
@@ -1230,7 +1259,7 @@ def _result(run: _Run, state: LoopState, k0: int, t_start: float) -> SynthesisRe
         },
         parameters=dict(run.problem.parameters),
         checks=it.checks,
-        settings=st.to_dict() | eng.describe(),
+        settings=st.to_dict() | eng.describe() | {"nominal_region_nodes": run.known_nodes},
         returned_iteration=it.k,
         optimality=opt,
         stop=state.stop,

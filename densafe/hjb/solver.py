@@ -353,18 +353,52 @@ def _slabs(grid: Grid, pointwise: bool) -> list[slice]:
 
 
 def _closed_loop(
-    grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array
+    grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array,
+    known: NDArray[np.bool_] | None = None,
 ) -> Array:
     """Drift ``F(x, u)`` (returned, ``(n, *grid.shape)``) and ``C(x, u) + sigma 1_Xd``
     (written into ``rhs``). Typed callables run slab by slab, so their temporaries and the
-    node coordinates never take more than a slab's memory."""
+    node coordinates never take more than a slab's memory. At ``known`` nodes the drift
+    and the right-hand side are 0: their rows read ``kappa V = 0``."""
     f = np.empty((grid.ndim,) + grid.shape)
     for sl in _slabs(grid, _pointwise(dynamics, cost)):
         fs, cs = _eval_fields(grid.points(sl), dynamics, cost,
                               np.ascontiguousarray(u[:, sl]), sl.start)
         f[:, sl] = fs
         np.add(cs, pen[sl], out=rhs[sl])
+    if known is not None:
+        f[:, known] = 0.0
+        rhs[known] = 0.0
     return f
+
+
+def _check_known(grid: Grid, known: ArrayLike | None, known_policy: ArrayLike | None,
+                 lo: Array, hi: Array) -> tuple[NDArray[np.bool_], Array] | None:
+    """``(mask, policy)`` of :func:`solve_hjb`'s known region, checked (None without one)."""
+    if known is None:
+        if known_policy is not None:
+            raise InvalidInput("`known_policy` needs `known`, the mask of its nodes")
+        return None
+    mask = np.asarray(known)
+    if mask.shape != grid.shape or mask.dtype != bool:
+        raise InvalidInput(f"`known` must be a boolean mask of shape {grid.shape}, got "
+                           f"{mask.dtype} {mask.shape}")
+    if known_policy is None:
+        raise InvalidInput("`known` needs `known_policy`, the policy at its nodes")
+    m = lo.size
+    pol = np.asarray(known_policy, dtype=float)
+    if pol.ndim == grid.ndim:
+        pol = pol[None]
+    if pol.shape != (m,) + grid.shape:
+        raise InvalidInput(f"`known_policy` must have shape {(m,) + grid.shape}, got "
+                           f"{pol.shape}")
+    vals = pol[:, mask]
+    if not np.all(np.isfinite(vals)):
+        raise InvalidInput("`known_policy` must be finite at the `known` nodes")
+    if np.any(vals < lo[:, None]) or np.any(vals > hi[:, None]):
+        raise InvalidInput("`known_policy` must lie in the input box [u_lo, u_hi] at the "
+                           "`known` nodes")
+    return mask, np.ascontiguousarray(vals)
 
 
 def _typed_model(grid: Grid, dynamics: ControlAffine, cost: QuadraticCost, lo: Array,
@@ -580,6 +614,22 @@ class _SearchImprover(_Improver):
         return _refine(H, u, self.lo, self.hi, self.step, self.tol, 1 if m == 1 else 2)
 
 
+class _KnownImprover(_Improver):
+    """Another improver, with the policy of the known nodes pinned to its given value."""
+
+    def __init__(self, inner: _Improver, mask: NDArray[np.bool_], values: Array) -> None:
+        self.inner, self.mask, self.values = inner, mask, values
+        self.name, self.detail = inner.name, inner.detail
+        self.resolution = inner.resolution
+
+    def pin(self, u: Array) -> Array:
+        u[:, self.mask] = self.values
+        return u
+
+    def improve(self, V: Array, current: Array | None) -> Array:
+        return self.pin(self.inner.improve(V, current))
+
+
 def _choose_improver(
     grid: Grid, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array, st: HJBSettings
 ) -> _Improver:
@@ -628,6 +678,8 @@ def solve_hjb(
     initial_policy: ArrayLike | None = None,
     settings: HJBSettings | None = None,
     callback: Callable[[int, Array, Array], None] | None = None,
+    known: ArrayLike | None = None,
+    known_policy: ArrayLike | None = None,
 ) -> HJBSolution:
     """Solve ``min_u {grad V . F + C + sigma 1_Xd} = kappa V`` on a grid by policy iteration.
 
@@ -652,6 +704,14 @@ def solve_hjb(
     settings : HJBSettings, optional
     callback : callable, optional
         ``callback(iteration, value, policy)`` after each evaluation.
+    known : array_like of bool, shape grid.shape, optional
+        Nodes where the exact solution is known to be ``V = 0`` with the policy
+        ``known_policy`` (a Dirichlet region: e.g. :func:`densafe.engine.nominal_region`,
+        the nodes from which the nominal controller runs at zero cost and penalty). Their
+        rows become ``kappa V = 0`` and their policy is never improved; every other row is
+        the upwind scheme as before.
+    known_policy : array_like, shape (m, *grid.shape), optional
+        The policy at the ``known`` nodes (read only there); required with ``known``.
 
     Returns
     -------
@@ -690,6 +750,7 @@ def solve_hjb(
         grid, dynamics, cost, kappa, u_lo, u_hi, sigma, danger, initial_value, initial_policy,
         settings)
     m = lo.size
+    fix = _check_known(grid, known, known_policy, lo, hi)
     levels: list[dict[str, Any]] = []
     t_coarse = 0.0
     coarse = _coarser(grid) if (st.multilevel and V is None and u_init is None
@@ -711,9 +772,13 @@ def solve_hjb(
         t0 = time.perf_counter()
         u = improver.improve(np.zeros(grid.shape) if V is None else V, None)
         trace.t_imp += time.perf_counter() - t0
+    if fix is not None:
+        improver = _KnownImprover(improver, *fix)
+        u = improver.pin(u)
     V, u, converged, info, message = _iterate(
         grid, dynamics, cost, k, pen, V, u, improver, max(st.policy_tol, improver.resolution),
-        np.ascontiguousarray(np.maximum(hi - lo, 1e-300)), st, trace, callback)
+        np.ascontiguousarray(np.maximum(hi - lo, 1e-300)), st, trace, callback,
+        None if fix is None else fix[0])
     total = time.perf_counter() - t_start
     return HJBSolution(
         grid=grid,
@@ -815,12 +880,13 @@ class _Trace:
 def _iterate(grid: Grid, dynamics: Dynamics, cost: Cost, k: float, pen: Array,
              V: Array | None, u: Array, improver: _Improver, pol_tol: float, span: Array,
              st: HJBSettings, trace: _Trace,
-             callback: Callable[[int, Array, Array], None] | None
+             callback: Callable[[int, Array, Array], None] | None,
+             known: NDArray[np.bool_] | None = None,
              ) -> tuple[Array, Array, bool, LinearSolveInfo, str]:
     """Policy iteration from the policy ``u``: ``(V, u, converged, last solve, message)``."""
     m = u.shape[0]
     rhs = np.empty(grid.shape)  # C_u + sigma 1_Xd, refilled for every policy
-    f: Array | None = _closed_loop(grid, dynamics, cost, u, pen, rhs)
+    f: Array | None = _closed_loop(grid, dynamics, cost, u, pen, rhs, known)
     ev = _Evaluator(grid, k, st.linear)
     converged = False
     lin_ok = False
@@ -887,7 +953,7 @@ def _iterate(grid: Grid, dynamics: Dynamics, cost: Cost, k: float, pen: Array,
         u = u_new
         del u_new
         sysm = None  # free the old system (and its preconditioner) before the callables run
-        f = _closed_loop(grid, dynamics, cost, u, pen, rhs)
+        f = _closed_loop(grid, dynamics, cost, u, pen, rhs, known)
     del sysm, f
     assert V is not None and info is not None
     trace.iterations = it

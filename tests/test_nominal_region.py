@@ -1,0 +1,178 @@
+"""The nominal region: where u0 is exactly optimal, given to the primal as Dirichlet data
+(issue 15, item 4).
+
+The sets are checked against closed forms on a 1-D system whose nominal closed loop is
+known (x' = u, u0 = -x, |u| <= 1: the loop runs monotonically to 0 and u0 saturates
+exactly where |x| > 1), and the Dirichlet rows against the same problem built explicitly
+with zero dynamics and cost on the region (plain callables, another improvement path).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from densafe import ControlAffine, Grid, QuadraticCost, SafeControlProblem, TruncatedGaussian
+from densafe.engine import SerialEngine, nominal_region
+from densafe.errors import InvalidInput
+from densafe.hjb import solve_hjb
+from densafe.synthesis import synthesize
+
+GRID = Grid([-2.0], [2.0], (81,))  # dx = 0.05
+X = GRID.points()[0]
+
+
+def _problem(danger, state_cost=None, kappa=1.0):
+    return SafeControlProblem(
+        dynamics=ControlAffine.linear([[0.0]], [[1.0]]),
+        cost=QuadraticCost(R=[[1.0]], reference=lambda x: -x[:1], state_cost=state_cost),
+        kappa=kappa, u_lo=[-1.0], u_hi=[1.0], danger=danger,
+        supply=TruncatedGaussian([-0.5], [0.01], [-0.8], [-0.2]))
+
+
+def _region(problem, margin):
+    return nominal_region(problem, GRID, problem.danger_mask(GRID), [margin])
+
+
+def test_region_is_where_u0_is_unsaturated_when_the_danger_is_out_of_reach():
+    prob = _problem(lambda x: x[0] >= 1.6 - 1e-12)
+    region = _region(prob, 0.2)
+    # the loop of u0 = -x runs to 0 without passing 1.35 (the danger nodes dilated by
+    # 0.2 m + half a cell): only the saturation |x| > 1 removes nodes
+    np.testing.assert_array_equal(region, np.abs(X) <= 1.0 + 1e-9)
+
+
+def test_region_excludes_the_starts_whose_loop_passes_near_the_danger():
+    prob = _problem(lambda x: (x[0] >= 0.5 - 1e-12) & (x[0] <= 0.7 + 1e-12))
+    region = _region(prob, 0.1)
+    # danger nodes 0.5..0.7, dilated by ceil(0.1 / 0.05 + 0.5) = 3 cells: 0.35..0.85; every
+    # start above 0.35 crosses it on its way to 0, every start below -1 saturates
+    np.testing.assert_array_equal(region, (X >= -1.0 - 1e-9) & (X < 0.35 - 1e-9))
+
+
+def test_a_state_cost_leaves_only_its_zero():
+    prob = _problem(lambda x: x[0] >= 1.6 - 1e-12, state_cost=lambda x: x[0] ** 2)
+    region = _region(prob, 0.2)
+    np.testing.assert_array_equal(region, np.abs(X) < 1e-9)
+
+
+def test_no_region_without_a_nominal_controller():
+    prob = SafeControlProblem(
+        dynamics=ControlAffine.linear([[0.0]], [[1.0]]), cost=QuadraticCost(R=[[1.0]]),
+        kappa=1.0, u_lo=[-1.0], u_hi=[1.0], danger=lambda x: x[0] >= 1.6,
+        supply=TruncatedGaussian([-0.5], [0.01], [-0.8], [-0.2]))
+    assert _region(prob, 0.2) is None
+
+
+def test_dirichlet_rows_equal_the_problem_built_with_zero_dynamics_there():
+    grid = Grid([-2.0, -1.0], [2.0, 1.0], (41, 21))
+    x = grid.points()
+    danger = (np.abs(x[0] - 1.0) < 0.3) & (np.abs(x[1]) < 0.3)
+    dyn = ControlAffine(lambda z: np.stack([z[1], -z[0] - z[1]]),
+                        lambda z: np.broadcast_to(np.array([[0.0], [1.0]]).reshape(
+                            (2, 1) + (1,) * (z.ndim - 1)), (2, 1) + z.shape[1:]))
+    cost = QuadraticCost(R=[[1.0]], reference=lambda z: -0.5 * z[1:2])
+    known = (x[0] < -1.0) & (np.abs(x[1]) < 0.5)
+    u0 = np.clip(-0.5 * x[1:2], -2.0, 2.0)
+    sol = solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
+                    sigma=50.0, danger=danger, known=known, known_policy=u0)
+    assert sol.converged
+    assert np.all(sol.value[known] == 0.0)
+    np.testing.assert_array_equal(sol.policy[:, known], u0[:, known])
+    off = ~known
+
+    def plain_dyn(z, u):
+        return np.where(off, dyn(z, u), 0.0)
+
+    def plain_cost(z, u):
+        return np.where(off, cost(z, u), 0.0)
+
+    ref = solve_hjb(grid, dynamics=plain_dyn, cost=plain_cost, kappa=0.5, u_lo=[-2.0],
+                    u_hi=[2.0], sigma=50.0, danger=danger & off)
+    assert ref.converged and ref.improvement != sol.improvement
+    np.testing.assert_allclose(sol.value, ref.value, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(sol.policy[:, off], ref.policy[:, off], atol=1e-5)
+    # and the region matters: without it V > 0 there (the scheme's diffusion)
+    free = solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
+                     sigma=50.0, danger=danger)
+    assert free.value[known].max() > 1e-3
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(known=np.ones((41, 21), bool)), "known_policy"),
+    (dict(known_policy=np.zeros((1, 41, 21))), "needs `known`"),
+    (dict(known=np.ones((41, 20), bool), known_policy=np.zeros((1, 41, 21))), "shape"),
+    (dict(known=np.ones((41, 21), bool), known_policy=np.full((1, 41, 21), 5.0)), "box"),
+    (dict(known=np.ones((41, 21), bool), known_policy=np.zeros((2, 41, 21))), "shape"),
+])
+def test_bad_known_arguments_are_refused(kw, match):
+    grid = Grid([-2.0, -1.0], [2.0, 1.0], (41, 21))
+    with pytest.raises(InvalidInput, match=match):
+        solve_hjb(grid, dynamics=ControlAffine.linear(np.zeros((2, 2)), [[0.0], [1.0]]),
+                  cost=QuadraticCost(R=[[1.0]]), kappa=0.5, u_lo=[-2.0], u_hi=[2.0], **kw)
+
+
+GOAL = np.array([2.0, 0.0])
+
+
+def _robot():
+    """A 2-D robot x' = u, u0 straight towards a goal behind a disc."""
+    goal = GOAL
+
+    def u0(z):
+        return np.clip(goal.reshape((2,) + (1,) * (z.ndim - 1)) - z, -1.0, 1.0) * 0.8
+
+    prob = SafeControlProblem(
+        dynamics=ControlAffine(lambda z: np.zeros_like(z),
+                               lambda z: np.broadcast_to(np.eye(2).reshape(
+                                   (2, 2) + (1,) * (z.ndim - 1)), (2, 2) + z.shape[1:])),
+        cost=QuadraticCost(R=np.eye(2), reference=u0), kappa=0.5,
+        u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0],
+        danger=lambda z: (z[0] - 0.3) ** 2 + z[1] ** 2 < 0.3 ** 2,
+        supply=TruncatedGaussian([-1.0, 0.0], [0.01, 0.01], [-1.2, -0.2], [-0.8, 0.2]))
+    return prob, Grid([-2.0, -1.5], [3.0, 1.5], (51, 31)), u0
+
+
+def test_synthesis_pins_u0_on_the_region_and_stays_safe():
+    prob, grid, u0 = _robot()
+    goal = GOAL
+    res = synthesize(prob, grid, progress=False, max_iter=40,
+                     density_options=dict(n_trajectories=400, bandwidth_cells=1.5, t_s="auto"))
+    assert res.converged
+    n_known = res.settings["nominal_region_nodes"]
+    assert n_known > 0
+    eng = SerialEngine(prob, grid)
+    h = 1.5 * np.asarray(grid.spacing)
+    region = nominal_region(prob, grid, eng.danger, 2 * h)
+    assert int(region.sum()) == n_known
+    assert np.all(res.value[region] == 0.0)
+    np.testing.assert_allclose(res.policy[:, region], u0(grid.points())[:, region])
+    off = synthesize(prob, grid, progress=False, max_iter=40, nominal_region=False,
+                     density_options=dict(n_trajectories=400, bandwidth_cells=1.5,
+                                          t_s="auto"))
+    assert off.converged and off.settings["nominal_region_nodes"] is None
+    # own RK4 of u* from fresh starts: never in the disc, and at the goal in the end
+    pol = res.controller()
+    z = prob.supply.sample(300, np.random.default_rng(3))
+    hit = prob.danger(z).copy()
+    dt = 0.01
+    for _ in range(1500):
+        def f(s):
+            return prob.dynamics(s, pol(s))
+        k1 = f(z)
+        k2 = f(z + 0.5 * dt * k1)
+        k3 = f(z + 0.5 * dt * k2)
+        k4 = f(z + dt * k3)
+        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        hit |= prob.danger(z)
+    assert not hit.any()
+    assert np.all(np.linalg.norm(z - goal[:, None], axis=0) < 0.1)
+
+
+def test_the_adjoint_stays_the_exact_dual_of_the_primal_with_the_region():
+    prob, grid, _ = _robot()
+    res = synthesize(prob, grid, progress=False, max_iter=40, density="adjoint")
+    assert res.converged and res.settings["nominal_region_nodes"] > 0
+    for h in res.history:
+        assert h["mass_check"]
+        assert h["primal_cost"] == pytest.approx(h["dual_cost"] + h["penalty_cost"], rel=1e-6)
