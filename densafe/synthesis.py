@@ -74,7 +74,7 @@ from densafe.engine import (
     nominal_region,
     trajectory_check,
 )
-from densafe.errors import InvalidArgumentType, InvalidInput
+from densafe.errors import InvalidArgumentType, InvalidInput, ResultError
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings
 from densafe.io import atomic_savez, load_npz, read_result_file
@@ -269,6 +269,9 @@ class SynthesisResult:
         under ``"runtime_policy"``. Algorithm 1's own trajectory check simulates the
         multilinear table; the runtime mode is what verification and :func:`load_policy`
         use.
+    nominal_region_nodes : int or None
+        The nodes the primal took as Dirichlet data ``V = 0, u* = u0`` (``nominal_region``;
+        None when off or not computed); ``result.json``'s ``"nominal_region_nodes"``.
     """
 
     grid: Grid
@@ -289,6 +292,7 @@ class SynthesisResult:
     stop: str = ""
     runtime_policy: dict[str, Any] = field(
         default_factory=lambda: {"mode": "interp", "jump": None})
+    nominal_region_nodes: int | None = None
 
     @property
     def iterations(self) -> int:
@@ -339,6 +343,7 @@ class SynthesisResult:
             "history": self.history,
             "parameters": self.parameters,
             "runtime_policy": self.runtime_policy,
+            "nominal_region_nodes": self.nominal_region_nodes,
         }
 
 
@@ -378,7 +383,17 @@ def load(path: str | Path) -> SynthesisResult:
         optimality=dict(meta.get("optimality", {})),
         stop=str(meta.get("stop", "")),
         runtime_policy=read_runtime_policy(meta.get("runtime_policy"), side),
+        nominal_region_nodes=_optional_int(meta.get("nominal_region_nodes"), p),
     )
+
+
+def _optional_int(v: Any, path: Any) -> int | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise ResultError(f"{path}: `nominal_region_nodes` must be a non-negative integer or "
+                          f"null, got {v!r}")
+    return v
 
 
 
@@ -1259,10 +1274,11 @@ def _result(run: _Run, state: LoopState, k0: int, t_start: float) -> SynthesisRe
         },
         parameters=dict(run.problem.parameters),
         checks=it.checks,
-        settings=st.to_dict() | eng.describe() | {"nominal_region_nodes": run.known_nodes},
+        settings=st.to_dict() | eng.describe(),
         returned_iteration=it.k,
         optimality=opt,
         stop=state.stop,
+        nominal_region_nodes=run.known_nodes,
     )
 
 

@@ -139,7 +139,7 @@ def test_synthesis_pins_u0_on_the_region_and_stays_safe():
     res = synthesize(prob, grid, progress=False, max_iter=40,
                      density_options=dict(n_trajectories=400, bandwidth_cells=1.5, t_s="auto"))
     assert res.converged
-    n_known = res.settings["nominal_region_nodes"]
+    n_known = res.nominal_region_nodes
     assert n_known > 0
     eng = SerialEngine(prob, grid)
     h = 1.5 * np.asarray(grid.spacing)
@@ -150,7 +150,7 @@ def test_synthesis_pins_u0_on_the_region_and_stays_safe():
     off = synthesize(prob, grid, progress=False, max_iter=40, nominal_region=False,
                      density_options=dict(n_trajectories=400, bandwidth_cells=1.5,
                                           t_s="auto"))
-    assert off.converged and off.settings["nominal_region_nodes"] is None
+    assert off.converged and off.nominal_region_nodes is None
     # own RK4 of u* from fresh starts: never in the disc, and at the goal in the end
     pol = res.controller()
     z = prob.supply.sample(300, np.random.default_rng(3))
@@ -172,7 +172,7 @@ def test_synthesis_pins_u0_on_the_region_and_stays_safe():
 def test_the_adjoint_stays_the_exact_dual_of_the_primal_with_the_region():
     prob, grid, _ = _robot()
     res = synthesize(prob, grid, progress=False, max_iter=40, density="adjoint")
-    assert res.converged and res.settings["nominal_region_nodes"] > 0
+    assert res.converged and res.nominal_region_nodes > 0
     for h in res.history:
         assert h["mass_check"]
         assert h["primal_cost"] == pytest.approx(h["dual_cost"] + h["penalty_cost"], rel=1e-6)
