@@ -271,7 +271,8 @@ class SynthesisResult:
         use.
     nominal_region_nodes : int or None
         The nodes the primal took as Dirichlet data ``V = 0, u* = u0`` (``nominal_region``;
-        None when off or not computed); ``result.json``'s ``"nominal_region_nodes"``.
+        None when off, or not applied: the PETSc backend runs without the region whatever
+        the setting); ``result.json``'s ``"nominal_region_nodes"``.
     """
 
     grid: Grid

@@ -157,7 +157,8 @@ def _history(res, key):
 @pytest.mark.parametrize("name", ["planar-2d", "unicycle-3d-periodic"])
 def test_algorithm1_adjoint_history_matches_serial(name):
     prob, grid = PROBLEMS[name]()
-    kw = dict(density="adjoint", max_iter=8, check_trajectories=200)
+    # the PETSc backend runs without the nominal region (the serial engine's alone)
+    kw = dict(density="adjoint", max_iter=8, check_trajectories=200, nominal_region=False)
     ser = synthesize(prob, grid, progress=False, hjb_settings=LINEAR, **kw)
     par = bk.synthesize_petsc(prob, grid, hjb_settings=LINEAR, root=None, **kw)
     assert len(par.history) == len(ser.history)
@@ -176,7 +177,8 @@ def test_algorithm1_adjoint_history_matches_serial(name):
 
 def test_algorithm1_kde_history_matches_serial():
     prob, grid = planar()
-    kw = dict(density="kde", max_iter=4, density_options=dict(n_trajectories=400, t_s=0.05))
+    kw = dict(density="kde", max_iter=4, nominal_region=False,
+              density_options=dict(n_trajectories=400, t_s=0.05))
     ser = synthesize(prob, grid, progress=False, hjb_settings=LINEAR, **kw)
     par = bk.synthesize_petsc(prob, grid, hjb_settings=LINEAR, **kw)
     assert len(par.history) == len(ser.history)
@@ -231,7 +233,8 @@ def test_cli_run_backend_petsc_writes_the_serial_result(tmp_path_factory):
     if comm.rank == 0:
         sc = load_scenario("examples/planar.toml", sets)
         serial = synthesize(sc.problem(), sc.grid(), sc.synthesis,
-                            density_options=sc.density_options(), progress=False)
+                            density_options=sc.density_options(), progress=False,
+                            nominal_region=False)  # as the PETSc backend runs
         _, _, grid, policy = read_result_file(out)
         assert grid == sc.grid()
         span = float(sc.problem().u_hi[0] - sc.problem().u_lo[0])
