@@ -24,7 +24,7 @@ from scipy.linalg import expm
 
 from densafe.density import density_adjoint
 from densafe.density.semilagrangian import DEFAULT_CFL, semi_lagrangian_chain
-from densafe.systems.toy import A_TOY, KAPPA_TOY, toy_closed_loop, toy_grid, toy_supply
+from densafe.toy import A_TOY, KAPPA_TOY, toy_closed_loop, toy_grid, toy_supply
 
 
 def closed_form(n: int) -> np.ndarray:

@@ -1,8 +1,16 @@
-"""The application layer: what ``densafe run``, ``densafe verify`` and ``densafe toy`` do.
+"""The application layer: what ``densafe run`` and ``densafe verify`` do.
 
-The library does the work; this module wires a scenario to the synthesis, the Monte Carlo
-check, the files and the figures, for any system, and prints a short summary. The library
-never imports this module.
+The library does the work; this module is the orchestration: it wires a scenario to the
+synthesis, the Monte Carlo check, the run folder, the report and the figures, for any
+system, and prints a short summary. The library never imports this module.
+
+Its parts, one module per concern:
+
+- :mod:`densafe.rundir`: the run folder (lock, manifest, staging and the move into place);
+- :mod:`densafe.report`: the report, one table rendered for the console, report.md and
+  report.html, and the JSON summary;
+- :mod:`densafe.figures`: the figures and the representative runs they draw;
+- :mod:`densafe.toy`: ``densafe toy`` (Fig. 3).
 
 A run's folder holds one run's files, written together after the synthesis and the
 verification: ``result.npz`` (``axis_k``, ``periodic``, ``policy`` of shape
@@ -12,37 +20,24 @@ and the figures; the JSON files carry the run id (``scenario.json`` also the sha
 system module's source, ``system_sha256``), and ``run.json``, written last, holds the run id
 and the sha256 of every file of the set. ``checkpoint.npz`` is the latest synthesis'
 checkpoint (for ``--resume``), not part of the set. ``.densafe.lock`` is the folder's lock:
-one ``densafe run`` or ``verify`` at a time.
+one ``densafe run`` or ``verify`` at a time. ``report.json`` also records ``versions``
+(:func:`densafe.versions`: densafe, Python, numpy, scipy, numba, the platform).
 
-The set is built whole in a staging folder inside the run's folder, ``.staging-RUNID``, and
-moved into place only when complete (:func:`_commit`): the files, then ``run.json`` last.
-Until then the earlier run's files are untouched, so an error late in a run (a failing
-``figures()``, a full disk) leaves the earlier run whole. The files of the earlier run that
-the new set does not write again are removed only when they are densafe's own (a run file
-name or a figure name) and unchanged since that run wrote them (their sha256).
-``report.json`` also records ``versions`` (:func:`densafe.versions`: densafe, Python,
-numpy, scipy, numba, the platform).
+A run is resolved once (:meth:`densafe.scenario.Scenario.resolve`: the problem, the grid
+and the compiled system), and the resolved parts are passed down to the checks, the
+synthesis, the verification and the figures.
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 import re
-import shutil
-import stat
-import tempfile
 import time
-import uuid
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from densafe._version import versions
 from densafe.errors import (
@@ -50,14 +45,12 @@ from densafe.errors import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
-    DensafeError,
     InvalidInput,
 )
+from densafe.figures import representative_runs
+from densafe.figures import write_figures as _figures
 from densafe.io import (
     MANIFEST,
-    MANIFEST_FORMAT,
-    TMP_SUFFIX,
-    atomic_savez,
     atomic_write_json,
     atomic_write_text,
     read_manifest,
@@ -65,28 +58,36 @@ from densafe.io import (
     sha256_file,
 )
 from densafe.policy import GridPolicy
+from densafe.report import console_lines, goal_ok, liveness_lines, report_md
 from densafe.resources import check_memory, hjb_bytes
-from densafe.scenario import SYSTEM_SHA256_KEY, Scenario, load_scenario
+from densafe.rundir import (
+    RUN_FILES,
+    STAGING_PREFIX,
+    FolderBusyError,
+    _check_out,
+    _commit,
+    _drop_staging,
+    _manifest_doc,
+    _new_run_id,
+    _old_files,
+    _read_json,
+    _stage,
+    folder_lock,
+    is_run_file,
+    recover_staging,
+)
+from densafe.scenario import SYSTEM_SHA256_KEY, ResolvedRun, Scenario, load_scenario
 from densafe.signals import SignalInterrupt, check_interrupt
 from densafe.synthesis import CHECKPOINT, SynthesisResult, checkpoint_state, load, synthesize
-from densafe.systems import UserCodeError, file_sha256, shipped_source
+from densafe.systems import file_sha256, shipped_source
 
 __all__ = ["EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_INTERRUPTED", "run", "run_verify",
-           "verify_scenario", "representative_runs", "folder_lock", "read_manifest",
-           "FolderBusyError", "Interrupted", "ToyResult", "run_toy"]
+           "verify_scenario", "runtime_policy", "representative_runs", "folder_lock",
+           "read_manifest", "FolderBusyError", "Interrupted"]
 
-Array = NDArray[np.float64]
-LOCK_FILE = ".densafe.lock"  # flock'ed by the process that writes the folder
-RUN_FILES = ("result.npz", "result.json", "scenario.json", "verify.json", "report.json",
-             "report.md", "report.html")
-STAGING_PREFIX = ".staging-"  # + run id: where a run's set is built before it is moved in
-SWAP = "swap.json"  # in the staging folder: the earlier run's files the set replaces
-FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
-_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 #: States the two definitions of X_d are cross-checked on, besides the grid nodes: this many
 #: from the supply and as many uniform in the grid's box.
 DANGER_CHECK_SAMPLES = 2000
-N_SAMPLE_RUNS = 12  # trajectories per controller in the figure
 
 
 # ---------------------------------------------------------------------- synthesis
@@ -103,47 +104,48 @@ def _mpi_rank(backend: str) -> int:
     return int(mpi.COMM_WORLD.Get_rank())
 
 
-def _synthesize(sc: Scenario, problem: Any, out_dir: Path, resume: bool,
-                progress: bool, backend: str = "serial") -> SynthesisResult:
+def _synthesize(rr: ResolvedRun, out_dir: Path, resume: bool, progress: bool,
+                backend: str = "serial") -> SynthesisResult:
     """The one place that calls Algorithm 1 (the scenario's [synthesis] is its settings).
 
     ``backend="petsc"`` runs :func:`densafe.backends.petsc.synthesize_petsc` on the ranks
     of ``mpiexec`` (no checkpoints there); rank 0 gets the gathered result.
     """
+    sc = rr.scenario
     if backend == "petsc":
         from densafe.backends.petsc import synthesize_petsc
 
-        result: SynthesisResult = synthesize_petsc(problem, sc.grid(), sc.synthesis,
+        result: SynthesisResult = synthesize_petsc(rr.problem, rr.grid, sc.synthesis,
                                 density_options=sc.density_options(), root=0,
                                 progress=progress and _mpi_rank(backend) == 0)
         return result
     opts = dict(sc.density_options())
-    if sc.synthesis.density == "kde":
-        compiled = sc.system.compiled(sc.params)
-        if compiled is not None:
-            opts.setdefault("compiled", compiled)  # the fused rollout engine (same states)
-    return synthesize(problem, sc.grid(), sc.synthesis, density_options=opts,
+    if sc.synthesis.density == "kde" and rr.compiled is not None:
+        opts.setdefault("compiled", rr.compiled)  # the fused rollout engine (same states)
+    return synthesize(rr.problem, rr.grid, sc.synthesis, density_options=opts,
                       checkpoint_dir=out_dir, resume=resume, progress=progress)
 
 
 # ---------------------------------------------------------------------- verification
 def verify_scenario(sc: Scenario, policy: Any, *, samples: int | None = None,
-                    seed: int | None = None, progress: bool = True) -> dict[str, Any]:
+                    seed: int | None = None, progress: bool = True,
+                    resolved: ResolvedRun | None = None) -> dict[str, Any]:
     """Monte Carlo check of ``u*`` (``policy``) and ``u0`` under the scenario's [verify].
 
     A :class:`GridPolicy` ``policy`` runs in its own ``mode``, recorded as
-    ``"runtime_policy"`` in the returned dict (verify.json)."""
+    ``"runtime_policy"`` in the returned dict (verify.json). ``resolved`` is the run's
+    :meth:`Scenario.resolve` (default: resolved here); ``samples`` and ``seed`` replace
+    the scenario's ``verify.samples`` and ``verify.seed``."""
     from densafe.verify import verify
 
-    v = sc.verify
-    prob = sc.problem()
+    rr = sc.resolve() if resolved is None else resolved
     rep = verify(
-        prob, {"u*": policy}, samples=v.samples if samples is None else int(samples),
-        seed=v.seed if seed is None else int(seed), dt=v.dt, horizon=v.horizon,
-        grid=sc.grid(), nominal=sc.nominal(), danger=sc.system.danger(sc.params),
+        rr.problem, {"u*": policy}, settings=sc.verify,
+        samples=None if samples is None else int(samples),
+        seed=None if seed is None else int(seed),
+        grid=rr.grid, nominal=sc.nominal(), danger=sc.system.danger(sc.params),
         distance=sc.system.distance(sc.params), goal=sc.system.goal(sc.params),
-        goal_mode=sc.system.goal_mode, compiled=sc.system.compiled(sc.params),
-        clip_input=v.clip_input, chunk=v.chunk, progress=progress,
+        goal_mode=sc.system.goal_mode, compiled=rr.compiled, progress=progress,
     )
     out = rep.to_dict()
     if isinstance(policy, GridPolicy):
@@ -158,441 +160,22 @@ def runtime_policy(sc: Scenario) -> dict[str, Any]:
     return {"mode": v.policy_mode, "jump": v.policy_jump if v.policy_mode == "commit" else None}
 
 
-def _fmt(v: Any, spec: str) -> str:
-    return "n/a" if v is None else format(v, spec)
-
-
-def _verify_lines(ver: dict[str, Any]) -> list[str]:
-    out = []
-    for name, r in ver["controllers"].items():
-        out.append(
-            f"  {name:>3}: unsafe {r['n_unsafe']}/{r['n_runs']} (95% upper bound "
-            f"{r['unsafe_upper95']:.2e}), clearance median {_fmt(r['clearance_median'], '+.4f')}"
-            f" worst {_fmt(r['clearance_worst'], '+.4f')}, goal "
-            f"{_fmt(None if r['goal_fraction'] is None else 100 * r['goal_fraction'], '.1f')}%"
-            f", mean cost {r['mean_cost']:.3g}, left grid {r['n_left_grid']}")
-    return out
-
-
-def _verify_table(ver: dict[str, Any]) -> list[str]:
-    lines = [
-        f"## Verification: {ver['samples']} runs from phi_+, RK4 dt = {ver['dt']} s, "
-        f"horizon {ver['horizon']} s",
-        "",
-        "| controller | unsafe | 95% upper bound | clearance median | clearance worst | "
-        "goal | mean cost | left grid |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for name, r in ver["controllers"].items():
-        goal = r["goal_fraction"]
-        lines.append(
-            f"| {name} | {r['n_unsafe']}/{r['n_runs']} | {r['unsafe_upper95']:.2e} | "
-            f"{_fmt(r['clearance_median'], '+.4f')} | {_fmt(r['clearance_worst'], '+.4f')} | "
-            f"{_fmt(None if goal is None else 100 * goal, '.1f')}% | {r['mean_cost']:.3g} | "
-            f"{r['n_left_grid']} |")
-    return lines
-
-
-def _report_md(report: dict[str, Any]) -> str:
-    t = report["timings"]
-    lines = [
-        f"# densafe run {report['system']}",
-        "",
-        f"- converged: **{report['converged']}** ({report['message']})",
-        f"- verified safe: **{report['verified_safe']}**; exit code {report['exit_code']}",
-        f"- iterations: {report['iterations']}",
-        f"- synthesis {t['synthesis']:.1f} s (HJB {t['hjb']:.1f} s, density "
-        f"{t['density']:.1f} s), verification {t['verification']:.1f} s, total "
-        f"{t['total']:.1f} s",
-    ]
-    checks = report.get("checks") or {}
-    if checks:
-        lines += ["", "| check | passed |", "|---|---|"]
-        lines += [f"| {k} | {v.get('passed')} |" for k, v in checks.items()]
-    ver = report.get("verification")
-    if ver:
-        lines += [""] + _verify_table(ver)
-        if ver.get("robustness"):
-            from densafe.robustness import robustness_lines
-
-            lines += [""] + robustness_lines(ver["robustness"])
-        live = (ver.get("liveness") or {}).get("u*")
-        if live:
-            flag = "**safe but stalls**" if live.get("verdict") == "safe but stalls" \
-                else live.get("verdict")
-            lines += ["", f"Liveness of u*: {flag} (goal in "
-                      f"{100 * live['goal_fraction']:.1f}% of the runs"
-                      + ("" if live.get("goal_where_nominal_safe") is None else
-                         f"; {100 * live['goal_where_nominal_safe']:.1f}% against u0's "
-                         f"{100 * live['nominal_goal_where_nominal_safe']:.1f}% on the "
-                         f"{live['n_nominal_safe']} runs where u0 stays safe") + ")"]
-    opt = report.get("optimality") or {}
-    if opt:
-        lines += [""] + _optimality_lines(opt)
-    lines += ["", "Figures: " + ", ".join(report.get("figures", [])), ""]
-    return "\n".join(lines)
-
-
 def _exit_code(converged: bool, ver: dict[str, Any], require_goal: float | None = None) -> int:
     safe = ver["controllers"]["u*"]["n_unsafe"] == 0
-    return EXIT_OK if converged and safe and _goal_ok(ver, require_goal) else EXIT_FAILED
+    return EXIT_OK if converged and safe and goal_ok(ver, require_goal) else EXIT_FAILED
 
 
-def _goal_ok(ver: dict[str, Any], require_goal: float | None) -> bool:
-    """``[verify] require_goal``: u* must reach the goal in at least that share of runs."""
-    if require_goal is None:
-        return True
-    g = ver["controllers"]["u*"].get("goal_fraction")
-    return g is not None and g >= require_goal
-
-
-def _liveness_lines(ver: dict[str, Any], require_goal: float | None) -> list[str]:
-    """The console warnings about liveness (empty when u* is live)."""
-    live = (ver.get("liveness") or {}).get("u*")
-    out = []
-    if live and live.get("stalls"):
-        where = ""
-        if live.get("goal_where_nominal_safe") is not None:
-            where = (f"; on the {live['n_nominal_safe']} runs where u0 stays safe u* reaches "
-                     f"it in {100 * live['goal_where_nominal_safe']:.1f}% and u0 in "
-                     f"{100 * live['nominal_goal_where_nominal_safe']:.1f}%")
-        out.append(f"warning: {live['verdict']}: u* reaches the goal in "
-                   f"{100 * live['goal_fraction']:.1f}% of the runs{where} (see README, "
-                   "'Safe but stalls')")
-    if not _goal_ok(ver, require_goal):
-        g = ver["controllers"]["u*"].get("goal_fraction")
-        out.append(f"require_goal: u* reaches the goal in "
-                   f"{'n/a' if g is None else f'{100 * g:.1f}%'} of the runs, below "
-                   f"`verify.require_goal` = {require_goal:g}: exit 1")
-    return out
-
-
-def _optimality_lines(opt: dict[str, Any]) -> list[str]:
-    if not opt:
-        return []
-    def f(v: Any, spec: str = ".4g") -> str:
-        return "n/a" if v is None else format(v, spec)
-
-    gap = opt.get("gap")
-    gap_s = "n/a" if gap is None else f"{100 * gap:.1f}%"
-    return [
-        "## Optimality (per start, in the grid's model)",
-        "",
-        "| cost of u* (model) | lower bound | gap | simulated cost of u* | unconstrained |",
-        "|---|---|---|---|---|",
-        f"| {f(opt.get('cost'))} | {f(opt.get('lower_bound'))} | "
-        f"{gap_s} | "
-        f"{f(opt.get('simulated_cost'))} | {f(opt.get('unconstrained'))} |",
-        "",
-        f"Bounded: {opt.get('bounds', '')}. Model: {opt.get('model', '')}. The simulated "
-        "cost is the density method's own Monte Carlo estimate of the continuous closed "
-        "loop (no bound applies to it).",
-    ]
-
-
-# ---------------------------------------------------------------------- figures
-def representative_runs(sc: Scenario, policy: Any, *, n_runs: int = N_SAMPLE_RUNS,
-                        seed: int = 0) -> dict[str, Any]:
-    """Recorded runs of ``u*`` and ``u0`` for the figures.
-
-    Returns
-    -------
-    dict
-        ``t`` (T,); ``x_us``, ``x_u0`` (T, n): from the supply's mean; ``u_star`` (T, m):
-        ``u*`` along its run and ``u0_along`` (T, m): ``u0`` along the run of ``u*``;
-        ``samples_us``, ``samples_u0`` (T, n, N): ``N`` runs from ``phi_+``.
-    """
-    from densafe.verify import trajectories
-
-    prob = sc.problem()
-    u0 = sc.nominal()
-    v = sc.verify
-    g = sc.grid()
-    mean = np.asarray(sc.supply_table["mean"], dtype=float)[:, None]
-    x0 = np.concatenate([mean, prob.supply.sample(n_runs, np.random.default_rng(seed))], axis=1)
-    t, xs, us = trajectories(prob, policy, x0, dt=v.dt, horizon=v.horizon, grid=g,
-                             clip_input=v.clip_input)
-    _, x0s, _ = trajectories(prob, u0, x0, dt=v.dt, horizon=v.horizon, grid=g,
-                             clip_input=v.clip_input)
-    along = np.full_like(us[:, :, 0], np.nan)
-    ok = np.all(np.isfinite(xs[:, :, 0]), axis=1)
-    if ok.any():
-        raw = np.asarray(u0(xs[ok, :, 0].T), dtype=float).reshape(us.shape[1], -1)
-        along[ok] = np.clip(raw, prob.u_lo[:, None], prob.u_hi[:, None]).T
-    return {"t": t, "x_us": xs[:, :, 0], "x_u0": x0s[:, :, 0], "u_star": us[:, :, 0],
-            "u0_along": along, "samples_us": xs[:, :, 1:], "samples_u0": x0s[:, :, 1:]}
-
-
-def _figures(sc: Scenario, res: SynthesisResult, out: Path, fmt: str = "png") -> list[str]:
-    from densafe import plots
-
-    g = res.grid
-    n = g.ndim
-    plane = sc.system.plot_axes(n)
-    names = sc.system.state_names(n)
-    mean = np.asarray(sc.supply_table["mean"], float)
-    at = [int(i) for i in g.nearest_index(mean)]
-    fields = {"value $V$": res.value, r"density $\rho_s$": res.density,
-              r"multiplier $\sigma$": res.sigma}
-    units = {"value $V$": "$V$: discounted cost (cost x s)",
-             r"density $\rho_s$": r"$\rho_s$: discounted time per unit state volume",
-             r"multiplier $\sigma$": r"$\sigma$: penalty added to $C$ (cost per s)"}
-    for j in range(res.policy.shape[0]):
-        key = f"policy $u^*_{j}$" if res.policy.shape[0] > 1 else "policy $u^*$"
-        fields[key] = res.policy[j]
-        units[key] = f"{key.split(' ', 1)[1]}: input (the system's units)"
-    plots.plot_slices(g.axes, fields, res.danger, plane, names, out / f"slices.{fmt}", at=at,
-                      maxed=[r"density $\rho_s$", r"multiplier $\sigma$"], units=units)
-    runs = representative_runs(sc, res.controller())
-    mask = plots._plane(res.danger.astype(float), plane, at, "max") > 0.5
-    # the exact sets in the plane through the supply's mean (not the grid's nodes)
-    dist = sc.system.distance(sc.params)
-    goal = sc.system.goal(sc.params)
-    exact = plots.plane_field(dist, g.lo, g.hi, plane, mean) if dist is not None else \
-        plots.plane_field(sc.system.danger(sc.params), g.lo, g.hi, plane, mean, mask=True)
-    goal_f = None if goal is None else plots.plane_field(goal, g.lo, g.hi, plane, mean,
-                                                         mask=True)
-    others = [k for k in range(n) if k not in plane]
-    where = (" at " + ", ".join(f"{names[k]} = {mean[k]:.3g}" for k in others)) if others \
-        else ""
-    plots.plot_trajectories(
-        {"safe $u^*$": runs["samples_us"], "nominal $u_0$": runs["samples_u0"]}, plane, names,
-        out / f"trajectories.{fmt}", danger=(g.axes[plane[0]], g.axes[plane[1]], mask),
-        title=f"{sc.name}: runs from $\\phi_+$ (danger set{where})",
-        danger_field=exact, goal_field=goal_f)
-    plots.plot_history(res.history, out / f"convergence.{fmt}", tol=sc.synthesis.tol,
-                       eps=sc.synthesis.eps)
-    files = [f"slices.{fmt}", f"trajectories.{fmt}", f"convergence.{fmt}"]
-    extra: dict[str, Any] = sc.system.figures(sc.params, runs, out)
-    for fname, fig in extra.items():
-        if not (is_run_file(fname) and fname not in RUN_FILES and fname not in files):
-            raise UserCodeError(sc.system.file, "figures(params, runs, out_dir)", ValueError(
-                f"it returned the file name {fname!r}: a figure needs a plain file name of "
-                f"its own ending in {', '.join(FIGURE_SUFFIXES)}"))
-        if not callable(getattr(fig, "savefig", None)):
-            raise UserCodeError(sc.system.file, "figures(params, runs, out_dir)", TypeError(
-                f"it returned {type(fig).__name__} for {fname!r}, not a matplotlib Figure"))
-        fname = str(Path(fname).with_suffix(f".{fmt}"))
-        plots.save_figure(fig, out / fname)
-        files.append(fname)
-    return files
-
-
-# ---------------------------------------------------------------------- the run folder
-class FolderBusyError(DensafeError, RuntimeError):
-    """Another ``densafe`` process holds the run folder's lock."""
-
-
+# ---------------------------------------------------------------------- the checks
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C or SIGTERM during a run; the message says where the checkpoint is."""
 
 
-def _check_out(out_dir: Path) -> None:
-    """Refuse an output folder that cannot be one, before any work (``--out`` named)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InvalidInput(f"`--out` {out_dir}: is a file, not a folder")
-    anc = out_dir
-    while not anc.exists():
-        if anc.parent == anc:
-            break
-        anc = anc.parent
-    if anc.exists() and not anc.is_dir():
-        raise InvalidInput(f"`--out` {out_dir}: {anc} is a file, not a folder")
-    # a probe, not os.access: root passes os.access on a read-only file system
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".densafe-probe.", suffix=TMP_SUFFIX, dir=anc)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        raise InvalidInput(f"`--out` {out_dir}: cannot write in {anc} "
-                         f"({err.strerror or type(err).__name__})") from err
-
-
-@contextmanager
-def folder_lock(folder: str | Path) -> Iterator[Path]:
-    """Hold the run folder's lock (``.densafe.lock``, an advisory ``flock``) while inside.
-
-    The lock file records the holder's pid. The operating system drops the lock when the
-    holder exits, however it exits (``kill -9`` included), so a stale lock never blocks.
-
-    Raises
-    ------
-    FolderBusyError
-        When another process holds it; the message names the lock file and the pid.
-    """
-    d = Path(folder)
-    lock = d / LOCK_FILE
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        try:
-            pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
-        finally:
-            os.close(fd)
-        raise FolderBusyError(
-            f"{d} is in use by another densafe run (pid {pid}, lock {lock}): wait for it to "
-            "finish or choose another --out") from None
-    try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
-        yield lock
-    finally:
-        try:
-            os.ftruncate(fd, 0)
-        finally:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            os.close(fd)
-
-
-def _new_run_id() -> str:
-    return time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:8]
-
-
-def _manifest_doc(run_id: str, system: str, digests: dict[str, str]) -> dict[str, Any]:
-    return {"format": MANIFEST_FORMAT, "run_id": run_id, "system": system, "files": digests}
-
-
-def _write_manifest(d: Path, run_id: str, system: str, files: Sequence[str]) -> None:
-    """``run.json``, written last: the run id and the sha256 of every file of the set."""
-    atomic_write_json(d / MANIFEST, _manifest_doc(run_id, system,
-                                                  {f: sha256_file(d / f) for f in files}))
-
-
-def is_run_file(name: Any) -> bool:
-    """Whether ``name`` can be a file of a run's set: one of :data:`RUN_FILES` or a plain
-    figure name (``slices.png``, ``fig4_paths.png``: no folder, no leading dot, a figure
-    suffix). Nothing else is ever moved or removed by a run (``notes.txt``, ``..``,
-    ``checkpoint.npz`` and ``run.json`` are not run files)."""
-    if not isinstance(name, str):
-        return False
-    if name in RUN_FILES:
-        return True
-    return bool(_PLAIN_NAME.fullmatch(name)) and name.lower().endswith(FIGURE_SUFFIXES)
-
-
-def _old_files(d: Path) -> dict[str, str]:
-    """The run files the folder's previous run listed in its manifest, with their sha256
-    there (empty if none; names that are not run files are left out)."""
-    try:
-        man = _read_json(d / MANIFEST)
-    except (OSError, ValueError):
-        return {}
-    files = man.get("files") if isinstance(man, dict) else None
-    if not isinstance(files, dict):
-        return {}
-    return {f: h for f, h in files.items() if is_run_file(f) and isinstance(h, str)}
-
-
-def _unchanged(path: Path, digest: str) -> bool:
-    """``path`` is a plain file (no link) whose sha256 is ``digest``."""
-    try:
-        if not stat.S_ISREG(os.lstat(path).st_mode):
-            return False
-        return sha256_file(path) == digest
-    except OSError:
-        return False
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _stage(d: Path, run_id: str, manifest: dict[str, Any], replaces: dict[str, str]) -> None:
-    """Finish a staging folder: ``swap.json`` (the earlier run's files the set replaces, with
-    their sha256) and then its manifest, which marks the staged set complete."""
-    staging = d / f"{STAGING_PREFIX}{run_id}"
-    atomic_write_json(staging / SWAP, {"run_id": run_id, "remove": replaces})
-    atomic_write_json(staging / MANIFEST, manifest)
-    _fsync_dir(staging)
-
-
-def _commit(d: Path, staging: Path) -> None:
-    """Move a complete staged set into the run folder ``d``, ``run.json`` last.
-
-    The earlier manifest goes first, so that a folder caught midway has none (``densafe
-    verify`` refuses it, and the next ``densafe run`` or ``verify`` finishes the move from
-    the staging folder). Only run files (:func:`is_run_file`) are moved; of the earlier
-    run's files that the set does not write again, only those unchanged since it wrote them
-    are removed.
-    """
-    man = _read_json(staging / MANIFEST)
-    plan = _read_json(staging / SWAP)
-    files = man.get("files") if isinstance(man, dict) else None
-    remove = plan.get("remove") if isinstance(plan, dict) else None
-    if not isinstance(files, dict) or not isinstance(remove, dict) or not all(
-            is_run_file(f) for f in files):
-        raise InvalidInput(f"{staging}: not a densafe staging folder (its {MANIFEST} or {SWAP} "
-                         "is not one densafe wrote); remove it")
-    (d / MANIFEST).unlink(missing_ok=True)
-    _fsync_dir(d)
-    for f in files:
-        src = staging / f
-        if src.is_file() and not src.is_symlink():
-            os.replace(src, d / f)
-    for f, digest in remove.items():
-        if is_run_file(f) and f not in files and isinstance(digest, str) and _unchanged(
-                d / f, digest):
-            (d / f).unlink(missing_ok=True)
-    _fsync_dir(d)
-    os.replace(staging / MANIFEST, d / MANIFEST)
-    _fsync_dir(d)
-    _drop_staging(staging)
-
-
-def _drop_staging(staging: Path) -> None:
-    try:
-        if staging.is_dir() and not staging.is_symlink():
-            shutil.rmtree(staging)
-    except OSError:
-        pass
-
-
-def recover_staging(d: str | Path) -> list[Path]:
-    """Finish what an interrupted run left in its folder (call it holding the lock).
-
-    A staging folder whose set is complete (its ``run.json`` is there) was caught while it
-    was being moved in: the move is finished. An incomplete one is removed (the earlier run
-    was never touched). Returns the staging folders handled.
-    """
-    folder = Path(d)
-    done = []
-    for st in sorted(folder.glob(f"{STAGING_PREFIX}*")):
-        if not st.is_dir() or st.is_symlink():
-            continue
-        if (st / MANIFEST).is_file() and (st / SWAP).is_file():
-            try:
-                _commit(folder, st)
-            except ValueError:
-                _drop_staging(st)
-        else:
-            _drop_staging(st)
-        done.append(st)
-    return done
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InvalidInput(f"{path}: not valid JSON ({err})") from err
-
-
-def _check_sizes(sc: Scenario, samples: int) -> None:
+def _check_sizes(rr: ResolvedRun, samples: int) -> None:
     """Fail fast on the verification's size (steps per run, run-steps, memory)."""
     from densafe.verify import check_size
 
-    g = sc.grid()
-    m = len(sc.system.problem(sc.params).u_lo)
+    sc, g = rr.scenario, rr.grid
+    m = len(rr.problem.u_lo)
     check_size(samples, g.ndim, m, dt=sc.verify.dt, horizon=sc.verify.horizon,
                chunk=sc.verify.chunk)
     # Algorithm 1's arrays (as synthesize() checks), before the model checks on the grid
@@ -699,7 +282,7 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
     out_dir = Path(out)
     rank = _mpi_rank(backend)
     if rank != 0:  # a worker rank: the synthesis only; rank 0 verifies and writes
-        res = _synthesize(sc, sc.problem(), out_dir, False, False, backend)
+        res = _synthesize(sc.resolve(), out_dir, False, False, backend)
         return 0 if res.converged else 1
     _check_out(out_dir)
     if resume and not (out_dir / f"{CHECKPOINT}.npz").exists():
@@ -709,28 +292,28 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
     n_ver = sc.verify.samples if verify_samples is None else int(verify_samples)
     if n_ver < 1:
         raise InvalidInput(f"`verify_samples` must be a positive integer, got {n_ver}")
-    _check_sizes(sc, n_ver)
-    problem = sc.problem()
-    grid = sc.grid()
-    _check_model(sc, problem, grid)
+    rr = sc.resolve()  # the problem, grid and compiled system, once for the whole run
+    _check_sizes(rr, n_ver)
+    _check_model(sc, rr.problem, rr.grid)
     out_dir.mkdir(parents=True, exist_ok=True)
     with folder_lock(out_dir):
         remove_orphans(out_dir)
         recover_staging(out_dir)
-        return _run_locked(sc, problem, grid, out_dir, resume, progress, figures, n_ver, t0,
-                           backend, figure_format=figure_format)
+        return _run_locked(rr, out_dir, resume, progress, figures, n_ver, t0, backend,
+                           figure_format=figure_format)
 
 
-def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bool,
-                progress: bool, figures: bool, n_ver: int, t0: float,
-                backend: str = "serial", *, figure_format: str = "png") -> int:
+def _run_locked(rr: ResolvedRun, out_dir: Path, resume: bool, progress: bool, figures: bool,
+                n_ver: int, t0: float, backend: str = "serial", *,
+                figure_format: str = "png") -> int:
+    sc, grid = rr.scenario, rr.grid
     print(f"densafe run {sc.name}: grid {grid.shape} ({grid.size} nodes"
           f"{', periodic ' + str(list(grid.periodic)) if grid.any_periodic else ''}), "
           f"density = {sc.synthesis.density}, step = {sc.synthesis.step}, out = {out_dir}"
           f"{', backend = ' + backend if backend != 'serial' else ''}")
     ck = out_dir / f"{CHECKPOINT}.npz"
     try:
-        res = _synthesize(sc, problem, out_dir, resume, progress, backend)
+        res = _synthesize(rr, out_dir, resume, progress, backend)
     except KeyboardInterrupt as err:
         where = (f"checkpoint in {ck}; continue with `densafe run ... --out {out_dir} "
                  "--resume`" if ck.exists() else "no checkpoint was written")
@@ -742,7 +325,8 @@ def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bo
     print(f"verifying u* and u0 on {n_ver} runs from phi_+ (RK4, dt = {sc.verify.dt} s, "
           f"{sc.verify.horizon} s) ...")
     try:
-        ver = verify_scenario(sc, res.controller(), samples=n_ver, progress=progress)
+        ver = verify_scenario(sc, res.controller(), samples=n_ver, progress=progress,
+                              resolved=rr)
     except KeyboardInterrupt as err:
         raise Interrupted(f"interrupted during the verification: nothing of this run was "
                           f"written but its final checkpoint {ck}; `densafe run ... --out "
@@ -753,7 +337,7 @@ def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bo
     staging = out_dir / f"{STAGING_PREFIX}{run_id}"
     try:
         staging.mkdir()
-        figs = _write_set(sc, res, ver, staging, run_id, code, figures,
+        figs = _write_set(rr, res, ver, staging, run_id, code, figures,
                           t0=t0, t_syn=t_syn, t_ver=t_ver,
                           figure_format=figure_format)
         check_interrupt()  # a Ctrl-C while the set was written: nothing of it is moved in
@@ -785,21 +369,22 @@ def _run_locked(sc: Scenario, problem: Any, grid: Any, out_dir: Path, resume: bo
                       f"{err.strerror or err} (they are complete in {staging}; the next "
                       "`densafe run` or `densafe verify` of the folder finishes the move)"
                       ) from err
-    print("\n".join(_verify_lines(ver) + _liveness_lines(ver, sc.verify.require_goal)))
+    print("\n".join(console_lines(ver) + liveness_lines(ver, sc.verify.require_goal)))
     print(f"wrote {out_dir} (run {run_id}): {', '.join(RUN_FILES)} and {len(figs)} figures "
           f"in {time.perf_counter() - t0:.0f} s; exit {code}")
     return code
 
 
-def _write_set(sc: Scenario, res: SynthesisResult, ver: dict[str, Any], staging: Path,
+def _write_set(rr: ResolvedRun, res: SynthesisResult, ver: dict[str, Any], staging: Path,
                run_id: str, code: int, figures: bool, *, t0: float, t_syn: float,
                t_ver: float, figure_format: str = "png") -> list[str]:
     """Write a run's set into ``staging``; returns the figures' file names."""
+    sc = rr.scenario
     res.save(staging / "result.npz")
     sha = sc.system.source_sha256
     atomic_write_json(staging / "scenario.json",
                       {"run_id": run_id, SYSTEM_SHA256_KEY: sha} | sc.to_dict())
-    figs = _figures(sc, res, staging, figure_format) if figures else []
+    figs = _figures(rr, res, staging, figure_format) if figures else []
     atomic_write_json(staging / "verify.json", {"run_id": run_id} | ver)
     report = {
         "run_id": run_id,
@@ -824,7 +409,7 @@ def _write_set(sc: Scenario, res: SynthesisResult, ver: dict[str, Any], staging:
         "versions": versions(),  # densafe, python, numpy, scipy, numba, platform
     }
     atomic_write_json(staging / "report.json", report)
-    atomic_write_text(staging / "report.md", _report_md(report))
+    atomic_write_text(staging / "report.md", report_md(report))
     _write_html(staging, report)
     return figs
 
@@ -1019,13 +604,13 @@ def _verify_locked(d: Path, scen: Path, samples: int | None, seed: int | None,
     if got != want:
         raise InvalidInput(f"{d}: result.npz was not computed for the scenario.json beside it "
                          f"({_first_difference(got, want)})")
-    if res.grid.shape != sc.grid().shape:
+    rr = sc.resolve()  # the problem, grid and compiled system, once for the whole verify
+    if res.grid.shape != rr.grid.shape:
         raise InvalidInput(f"{d}: result.npz's grid {res.grid.shape} is not scenario.json's "
-                         f"{sc.grid().shape}")
+                         f"{rr.grid.shape}")
     n = sc.verify.samples if samples is None else int(samples)
-    _check_sizes(sc, n)
-    problem = sc.problem()
-    _check_model(sc, problem, sc.grid())
+    _check_sizes(rr, n)
+    _check_model(sc, rr.problem, rr.grid)
     if margin is not None:
         from densafe.robustness import _margin_setup
 
@@ -1035,7 +620,7 @@ def _verify_locked(d: Path, scen: Path, samples: int | None, seed: int | None,
     # the run's [verify] policy_mode (scenario.json), as result.json recorded it
     u_star = GridPolicy(res.grid, res.policy, mode=sc.verify.policy_mode,
                         jump=sc.verify.policy_jump)
-    ver = verify_scenario(sc, u_star, samples=n, seed=seed, progress=progress)
+    ver = verify_scenario(sc, u_star, samples=n, seed=seed, progress=progress, resolved=rr)
     rob_lines: list[str] = []
     if sc.verify.robustness is not None or margin is not None:
         from densafe.robustness import robustness_lines, robustness_section
@@ -1061,7 +646,7 @@ def _verify_locked(d: Path, scen: Path, samples: int | None, seed: int | None,
             report["exit_code"] = _exit_code(bool(report.get("converged")), ver,
                                              sc.verify.require_goal)
             atomic_write_json(staging / "report.json", report)
-            atomic_write_text(staging / "report.md", _report_md(report))
+            atomic_write_text(staging / "report.md", report_md(report))
             if "report.html" in man["files"]:
                 _write_html(d, report, into=staging)
         digests = {f: sha256_file(staging / f) if (staging / f).is_file() else man["files"][f]
@@ -1075,10 +660,10 @@ def _verify_locked(d: Path, scen: Path, samples: int | None, seed: int | None,
         _drop_staging(staging)
         raise
     _commit(d, staging)
-    print("\n".join(_verify_lines(ver) + _liveness_lines(ver, sc.verify.require_goal)
+    print("\n".join(console_lines(ver) + liveness_lines(ver, sc.verify.require_goal)
                     + ([""] + rob_lines if rob_lines else [])))
     safe = ver["controllers"]["u*"]["n_unsafe"] == 0
-    return EXIT_OK if safe and _goal_ok(ver, sc.verify.require_goal) else EXIT_FAILED
+    return EXIT_OK if safe and goal_ok(ver, sc.verify.require_goal) else EXIT_FAILED
 
 
 def _first_difference(a: Any, b: Any, path: str = "") -> str:
@@ -1092,124 +677,3 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
                 return _first_difference(a[k], b[k], key)
     return f"`{path}`: result {a!r}, scenario {b!r}"
 
-
-# ---------------------------------------------------------------------- the toy (Fig. 3)
-@dataclass
-class ToyResult:
-    """Everything :func:`run_toy` computed.
-
-    Attributes
-    ----------
-    grid : Grid
-    results : dict of str to DensityResult
-        Keyed ``"kde"``, ``"characteristics"``, ``"adjoint"`` (the upwind chain's) and
-        ``"adjoint_sl"`` (the semi-Lagrangian chain's, :mod:`densafe.density.semilagrangian`).
-    differences : dict of (str, str) to (float, float)
-        ``(a, b) -> (relative L1, relative max)`` of ``a`` against ``b``.
-    expected_mass : float
-        ``Phi_+ / kappa``.
-    npz_path, png_path : Path
-    seconds : float
-    """
-
-    grid: Any
-    results: dict[str, Any]
-    differences: dict[tuple[str, str], tuple[float, float]]
-    expected_mass: float
-    npz_path: Path
-    png_path: Path | None
-    seconds: float
-    settings: dict[str, object] = field(default_factory=dict)
-
-    @property
-    def rho_kde(self) -> Array:
-        return np.asarray(self.results["kde"].density)
-
-    @property
-    def rho_ode(self) -> Array:
-        return np.asarray(self.results["characteristics"].density)
-
-    @property
-    def rho_adjoint(self) -> Array:
-        return np.asarray(self.results["adjoint"].density)
-
-    @property
-    def rho_adjoint_sl(self) -> Array:
-        return np.asarray(self.results["adjoint_sl"].density)
-
-    def summary(self) -> str:
-        """A short human-readable report (what ``densafe toy`` prints)."""
-        lines = [f"toy example (Fig. 3): grid {self.grid.shape}, Phi_+/kappa = "
-                 f"{self.expected_mass:.6g}"]
-        for name, r in self.results.items():
-            lines.append(
-                f"  {name:16s} mass {r.total_mass:.6g} ({100 * r.mass_error:+.3f}% vs "
-                f"Phi_+/kappa)  {r.timings.get('total', float('nan')):.2f} s")
-        for (a, b), (l1, mx) in self.differences.items():
-            lines.append(f"  {a} vs {b}: relative L1 {100 * l1:.3f}%, relative max "
-                         f"{100 * mx:.3f}%")
-        png = f" and {self.png_path}" if self.png_path else ""
-        lines.append(f"  wrote {self.npz_path}{png}")
-        lines.append(f"  total {self.seconds:.1f} s")
-        return "\n".join(lines)
-
-
-def run_toy(out_dir: str | Path, *, samples: int | None = None, seed: int | None = 0,
-            grid_n: int | None = None, bandwidth: float | None = None,
-            t_s: float | None = None, plot: bool = True, progress: bool = True) -> ToyResult:
-    """Fig. 3: ``rho_s`` of the toy system by KDE, characteristics and the two adjoints.
-
-    Writes ``toy.npz`` (``axis_0``, ``axis_1``, ``rho_kde``, ``rho_ode``, ``rho_adjoint``
-    (upwind), ``rho_adjoint_sl`` (semi-Lagrangian), indexed ``[i, j] = (axis_0[i],
-    axis_1[j])``) and ``toy.png`` into ``out_dir``.
-    """
-    from densafe.density import density_adjoint, density_characteristics, density_kde
-    from densafe.systems import toy
-
-    samples = toy.DEFAULT_SAMPLES if samples is None else samples
-    grid_n = toy.DEFAULT_GRID if grid_n is None else grid_n
-    t_s = toy.DEFAULT_T_S if t_s is None else t_s
-    if int(grid_n) != grid_n or grid_n < 3:
-        raise InvalidInput(f"`grid_n` must be an integer >= 3, got {grid_n!r}")
-    if int(samples) != samples or samples < 1:
-        raise InvalidInput(f"`samples` must be a positive integer, got {samples!r}")
-    t0 = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    grid = toy.toy_grid(int(grid_n))
-    supply = toy.toy_supply()
-    kappa = toy.KAPPA_TOY
-    res: dict[str, Any] = {}
-    res["kde"] = density_kde(grid, toy.toy_closed_loop, None, supply, kappa,
-                             n_trajectories=int(samples), t_s=t_s, bandwidth=bandwidth,
-                             rng=seed, progress=progress)
-    res["characteristics"] = density_characteristics(
-        grid, toy.toy_closed_loop, None, supply, kappa, dt=0.05,
-        divergence=toy.toy_divergence)
-    res["adjoint"] = density_adjoint(grid, toy.toy_closed_loop, None, supply, kappa)
-    res["adjoint_sl"] = density_adjoint(grid, toy.toy_closed_loop, None, supply, kappa,
-                                        scheme="semi-lagrangian")
-    ode = res["characteristics"].density
-    diffs = {
-        ("kde", "characteristics"): toy.compare(res["kde"].density, ode),
-        ("adjoint", "characteristics"): toy.compare(res["adjoint"].density, ode),
-        ("adjoint_sl", "characteristics"): toy.compare(res["adjoint_sl"].density, ode),
-        ("kde", "adjoint"): toy.compare(res["kde"].density, res["adjoint"].density),
-    }
-    npz = out / "toy.npz"
-    atomic_savez(npz, axis_0=grid.axes[0], axis_1=grid.axes[1], rho_kde=res["kde"].density,
-                 rho_ode=ode, rho_adjoint=res["adjoint"].density,
-                 rho_adjoint_sl=res["adjoint_sl"].density)
-    result = ToyResult(
-        grid=grid, results=res, differences=diffs, expected_mass=supply.total / kappa,
-        npz_path=npz, png_path=None, seconds=0.0,
-        settings={"samples": samples, "seed": seed, "grid_n": grid_n,
-                  "bandwidth": np.asarray(res["kde"].info["bandwidth"]).tolist(), "t_s": t_s})
-    if plot:
-        from densafe.plots import plot_toy
-
-        result.png_path = out / "toy.png"
-        plot_toy(grid.axes, ode, res["kde"].density, res["adjoint"].density, result.png_path,
-                 rho_adjoint_sl=res["adjoint_sl"].density)
-    result.seconds = time.perf_counter() - t0
-    return result

@@ -162,7 +162,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_toy(args: argparse.Namespace) -> int:
-    from densafe.app import run_toy
+    from densafe.toy import run_toy
 
     res = run_toy(
         args.out, samples=args.samples, seed=args.seed, grid_n=args.grid,

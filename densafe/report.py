@@ -1,4 +1,10 @@
-"""A run's report for a person (``report.html``) and for a program (``--json``).
+"""A run's report: on the console, in ``report.md``, ``report.html`` and ``--json``.
+
+The verification table is one table (:data:`VERIFY_COLUMNS`, its cells from
+:func:`verify_rows`; its numbers are verify.json's) rendered three ways: the console lines
+(:func:`console_lines`), report.md's table (:func:`markdown_table`, in :func:`report_md`)
+and report.html's (:func:`render_html`). The liveness warnings (:func:`liveness_lines`) and
+the optimality table (:func:`optimality_lines`) are here too.
 
 :func:`render_html` turns a run's ``report.json`` and ``scenario.json`` documents into one
 self-contained HTML page: the scenario (system, parameters, grid, supply, settings), the
@@ -19,7 +25,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["render_html", "summary"]
+__all__ = ["render_html", "summary", "report_md", "console_lines", "markdown_table",
+           "verify_rows", "liveness_lines", "optimality_lines", "goal_ok", "VERIFY_COLUMNS"]
 
 _MIME = {".png": "image/png", ".svg": "image/svg+xml", ".pdf": "application/pdf"}
 
@@ -146,10 +153,8 @@ def render_html(report: Mapping[str, Any], scenario: Mapping[str, Any] | None,
         parts.append(f"<p>{_e(ver.get('samples'))} runs per controller from phi_+, RK4 dt = "
                      f"{_e(ver.get('dt'))} s, horizon {_e(ver.get('horizon'))} s, seed "
                      f"{_e(ver.get('seed'))}</p>")
-        cols = ["n_unsafe", "unsafe_upper95", "clearance_median", "clearance_worst",
-                "goal_fraction", "mean_cost", "n_left_grid"]
-        head = ["controller", "unsafe", "95% upper bound", "clearance median",
-                "clearance worst", "goal", "mean cost", "left grid"]
+        cols = [k for k, _ in VERIFY_COLUMNS]
+        head = ["controller", *(h for _, h in VERIFY_COLUMNS)]
         rows = []
         for name, r in (ver.get("controllers") or {}).items():
             cells = [_e(name)]
@@ -189,6 +194,155 @@ def render_html(report: Mapping[str, Any], scenario: Mapping[str, Any] | None,
     return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
             f"<title>densafe run {_e(sysname)}</title>\n<style>{_CSS}</style>\n</head>\n"
             f"<body>\n{body}\n</body>\n</html>\n")
+
+
+# ---------------------------------------------------------------------- the verification table
+#: The verification table's columns: (key, header). One table, rendered three ways: on the
+#: console (:func:`console_lines`), in report.md (:func:`markdown_table`) and in report.html
+#: (:func:`render_html`); its numbers are verify.json's (``ver["controllers"]``).
+VERIFY_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("n_unsafe", "unsafe"), ("unsafe_upper95", "95% upper bound"),
+    ("clearance_median", "clearance median"), ("clearance_worst", "clearance worst"),
+    ("goal_fraction", "goal"), ("mean_cost", "mean cost"), ("n_left_grid", "left grid"))
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def verify_rows(ver: Mapping[str, Any]) -> list[tuple[str, dict[str, str]]]:
+    """The verification table's rows as text: ``(controller, {key: cell})`` for the keys of
+    :data:`VERIFY_COLUMNS`, one row per controller of ``ver["controllers"]``."""
+    rows = []
+    for name, r in ver["controllers"].items():
+        goal = r["goal_fraction"]
+        rows.append((str(name), {
+            "n_unsafe": f"{r['n_unsafe']}/{r['n_runs']}",
+            "unsafe_upper95": f"{r['unsafe_upper95']:.2e}",
+            "clearance_median": _fmt(r["clearance_median"], "+.4f"),
+            "clearance_worst": _fmt(r["clearance_worst"], "+.4f"),
+            "goal_fraction": f"{_fmt(None if goal is None else 100 * goal, '.1f')}%",
+            "mean_cost": f"{r['mean_cost']:.3g}",
+            "n_left_grid": f"{r['n_left_grid']}",
+        }))
+    return rows
+
+
+def console_lines(ver: Mapping[str, Any]) -> list[str]:
+    """The verification table as the console lines ``densafe run`` and ``verify`` print."""
+    return [f"  {name:>3}: unsafe {c['n_unsafe']} (95% upper bound {c['unsafe_upper95']}), "
+            f"clearance median {c['clearance_median']} worst {c['clearance_worst']}, goal "
+            f"{c['goal_fraction']}, mean cost {c['mean_cost']}, left grid {c['n_left_grid']}"
+            for name, c in verify_rows(ver)]
+
+
+def markdown_table(ver: Mapping[str, Any]) -> list[str]:
+    """The verification table as report.md's section (its heading and its table)."""
+    keys = [k for k, _ in VERIFY_COLUMNS]
+    lines = [
+        f"## Verification: {ver['samples']} runs from phi_+, RK4 dt = {ver['dt']} s, "
+        f"horizon {ver['horizon']} s",
+        "",
+        "| controller | " + " | ".join(h for _, h in VERIFY_COLUMNS) + " |",
+        "|---|" + "---|" * len(VERIFY_COLUMNS),
+    ]
+    lines += [f"| {name} | " + " | ".join(c[k] for k in keys) + " |"
+              for name, c in verify_rows(ver)]
+    return lines
+
+
+def goal_ok(ver: Mapping[str, Any], require_goal: float | None) -> bool:
+    """``[verify] require_goal``: u* must reach the goal in at least that share of runs."""
+    if require_goal is None:
+        return True
+    g = ver["controllers"]["u*"].get("goal_fraction")
+    return g is not None and g >= require_goal
+
+
+def liveness_lines(ver: Mapping[str, Any], require_goal: float | None) -> list[str]:
+    """The console warnings about liveness (empty when u* is live)."""
+    live = (ver.get("liveness") or {}).get("u*")
+    out = []
+    if live and live.get("stalls"):
+        where = ""
+        if live.get("goal_where_nominal_safe") is not None:
+            where = (f"; on the {live['n_nominal_safe']} runs where u0 stays safe u* reaches "
+                     f"it in {100 * live['goal_where_nominal_safe']:.1f}% and u0 in "
+                     f"{100 * live['nominal_goal_where_nominal_safe']:.1f}%")
+        out.append(f"warning: {live['verdict']}: u* reaches the goal in "
+                   f"{100 * live['goal_fraction']:.1f}% of the runs{where} (see README, "
+                   "'Safe but stalls')")
+    if not goal_ok(ver, require_goal):
+        g = ver["controllers"]["u*"].get("goal_fraction")
+        out.append(f"require_goal: u* reaches the goal in "
+                   f"{'n/a' if g is None else f'{100 * g:.1f}%'} of the runs, below "
+                   f"`verify.require_goal` = {require_goal:g}: exit 1")
+    return out
+
+
+def optimality_lines(opt: Mapping[str, Any]) -> list[str]:
+    """The optimality report (``report["optimality"]``) as a Markdown table."""
+    if not opt:
+        return []
+    def f(v: Any, spec: str = ".4g") -> str:
+        return "n/a" if v is None else format(v, spec)
+
+    gap = opt.get("gap")
+    gap_s = "n/a" if gap is None else f"{100 * gap:.1f}%"
+    return [
+        "## Optimality (per start, in the grid's model)",
+        "",
+        "| cost of u* (model) | lower bound | gap | simulated cost of u* | unconstrained |",
+        "|---|---|---|---|---|",
+        f"| {f(opt.get('cost'))} | {f(opt.get('lower_bound'))} | "
+        f"{gap_s} | "
+        f"{f(opt.get('simulated_cost'))} | {f(opt.get('unconstrained'))} |",
+        "",
+        f"Bounded: {opt.get('bounds', '')}. Model: {opt.get('model', '')}. The simulated "
+        "cost is the density method's own Monte Carlo estimate of the continuous closed "
+        "loop (no bound applies to it).",
+    ]
+
+
+def report_md(report: Mapping[str, Any]) -> str:
+    """``report.md``: the run's report (``report.json``'s document) in Markdown."""
+    t = report["timings"]
+    lines = [
+        f"# densafe run {report['system']}",
+        "",
+        f"- converged: **{report['converged']}** ({report['message']})",
+        f"- verified safe: **{report['verified_safe']}**; exit code {report['exit_code']}",
+        f"- iterations: {report['iterations']}",
+        f"- synthesis {t['synthesis']:.1f} s (HJB {t['hjb']:.1f} s, density "
+        f"{t['density']:.1f} s), verification {t['verification']:.1f} s, total "
+        f"{t['total']:.1f} s",
+    ]
+    checks = report.get("checks") or {}
+    if checks:
+        lines += ["", "| check | passed |", "|---|---|"]
+        lines += [f"| {k} | {v.get('passed')} |" for k, v in checks.items()]
+    ver = report.get("verification")
+    if ver:
+        lines += [""] + markdown_table(ver)
+        if ver.get("robustness"):
+            from densafe.robustness import robustness_lines
+
+            lines += [""] + robustness_lines(ver["robustness"])
+        live = (ver.get("liveness") or {}).get("u*")
+        if live:
+            flag = "**safe but stalls**" if live.get("verdict") == "safe but stalls" \
+                else live.get("verdict")
+            lines += ["", f"Liveness of u*: {flag} (goal in "
+                      f"{100 * live['goal_fraction']:.1f}% of the runs"
+                      + ("" if live.get("goal_where_nominal_safe") is None else
+                         f"; {100 * live['goal_where_nominal_safe']:.1f}% against u0's "
+                         f"{100 * live['nominal_goal_where_nominal_safe']:.1f}% on the "
+                         f"{live['n_nominal_safe']} runs where u0 stays safe") + ")"]
+    opt = report.get("optimality") or {}
+    if opt:
+        lines += [""] + optimality_lines(opt)
+    lines += ["", "Figures: " + ", ".join(report.get("figures", [])), ""]
+    return "\n".join(lines)
 
 
 def summary(report: Mapping[str, Any], out_dir: str | Path) -> dict[str, Any]:

@@ -63,8 +63,8 @@ from densafe.supply import TruncatedGaussian
 from densafe.synthesis import SynthesisSettings
 from densafe.systems import PROBE_STATES, System, load_system, params_to_dict
 
-__all__ = ["Scenario", "VerifySettings", "load_scenario", "list_scenarios", "scenario_path",
-           "scenario_from_dict", "parse_override", "merge"]
+__all__ = ["Scenario", "ResolvedRun", "VerifySettings", "load_scenario", "list_scenarios",
+           "scenario_path", "scenario_from_dict", "parse_override", "merge"]
 
 #: Key ``densafe run`` writes into scenario.json beside the scenario: the sha256 of the
 #: system module's source (``densafe verify`` compares it before importing anything).
@@ -277,6 +277,40 @@ class Scenario:
             "density": self.density,
             "verify": dataclasses.asdict(self.verify),
         })
+
+    def resolve(self) -> ResolvedRun:
+        """The run's problem, grid and compiled system, built once (:class:`ResolvedRun`).
+
+        ``densafe run`` and ``densafe verify`` resolve a scenario once and pass the parts
+        down (the checks, the synthesis, the verification and the figures), instead of
+        calling the system's factories again at each step.
+        """
+        return ResolvedRun(scenario=self, problem=self.problem(), grid=self.grid(),
+                           compiled=self.system.compiled(self.params))
+
+
+@dataclass(frozen=True, eq=False)
+class ResolvedRun:
+    """A scenario resolved once for a run (:meth:`Scenario.resolve`).
+
+    Attributes
+    ----------
+    scenario : Scenario
+        The scenario it was resolved from.
+    problem : SafeControlProblem
+        :meth:`Scenario.problem`: the system's problem with the scenario's ``kappa``,
+        supply and description.
+    grid : Grid
+        :meth:`Scenario.grid`.
+    compiled : CompiledSystem or None
+        The system's compiled parts (the fused rollouts and the compiled verification),
+        None when it has none.
+    """
+
+    scenario: Scenario
+    problem: SafeControlProblem
+    grid: Grid
+    compiled: Any = None
 
 
 def _system_section(t: Any, base_dir: Path | None, sha256: str | None = None

@@ -30,7 +30,7 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numba
 import numpy as np
@@ -1009,14 +1009,57 @@ def _summarize(name: str, r: RunSummary, has_distance: bool, has_goal: bool, eng
     )
 
 
+class VerifyOptions(Protocol):
+    """What :func:`verify` reads of its ``settings``: the fields of
+    :class:`densafe.scenario.VerifySettings` (the scenario's ``[verify]``)."""
+
+    @property
+    def samples(self) -> int: ...
+    @property
+    def seed(self) -> int: ...
+    @property
+    def dt(self) -> float: ...
+    @property
+    def horizon(self) -> float: ...
+    @property
+    def chunk(self) -> int: ...
+    @property
+    def clip_input(self) -> bool: ...
+
+
+#: :func:`verify`'s defaults where neither a keyword nor ``settings`` gives the option.
+VERIFY_DEFAULTS: dict[str, Any] = {"samples": 10_000, "seed": 0, "clip_input": True,
+                                   "chunk": 2_000}
+
+
+def _verify_options(settings: VerifyOptions | None, **given: Any) -> dict[str, Any]:
+    """The options of :func:`verify`: each keyword given, else ``settings``' field, else
+    :data:`VERIFY_DEFAULTS` (``dt`` and ``horizon`` have none: one of the two must say)."""
+    if settings is not None and not all(hasattr(settings, k) for k in given):
+        raise InvalidArgumentType("`settings` must be a densafe.scenario.VerifySettings (with "
+                                  f"the fields {', '.join(given)}), got "
+                                  f"{type(settings).__name__}")
+    out = {}
+    for key, v in given.items():
+        if v is None and settings is not None:
+            v = getattr(settings, key)
+        if v is None:
+            if key not in VERIFY_DEFAULTS:
+                raise InvalidArgumentType(f"verify() needs `{key}` (or `settings`)")
+            v = VERIFY_DEFAULTS[key]
+        out[key] = v
+    return out
+
+
 def verify(
     problem: SafeControlProblem,
     controllers: Callable[[Array], Array] | Mapping[str, Callable[[Array], Array]],
     *,
-    samples: int = 10_000,
-    seed: int = 0,
-    dt: float,
-    horizon: float,
+    settings: VerifyOptions | None = None,
+    samples: int | None = None,
+    seed: int | None = None,
+    dt: float | None = None,
+    horizon: float | None = None,
     grid: Grid | None = None,
     nominal: Callable[[Array], Array] | None = None,
     danger: Callable[[Array], Any] | None = None,
@@ -1024,8 +1067,8 @@ def verify(
     goal: Callable[[Array], Any] | None = None,
     goal_mode: str = "final",
     compiled: CompiledSystem | None = None,
-    clip_input: bool = True,
-    chunk: int = 2_000,
+    clip_input: bool | None = None,
+    chunk: int | None = None,
     engine: str = "auto",
     progress: bool = False,
 ) -> VerificationReport:
@@ -1037,9 +1080,14 @@ def verify(
     controllers : callable or mapping of str to callable
         ``u(x)``, state-first ``(n, N) -> (m, N)``, e.g. ``{"u*": result.controller()}``.
         A single callable is named ``"policy"``.
+    settings : VerifySettings, optional
+        The scenario's ``[verify]`` (:class:`densafe.scenario.VerifySettings`): its
+        ``samples``, ``seed``, ``dt``, ``horizon``, ``chunk`` and ``clip_input``. A keyword
+        given beside it replaces its field; without it, the keywords say (``dt`` and
+        ``horizon`` then must be given).
     samples, seed : int
         Runs per controller (the same initial states for every controller) and the seed of
-        their draw.
+        their draw (default 10000 and 0).
     dt, horizon : float
         RK4 step and horizon.
     grid : Grid, optional
@@ -1050,14 +1098,24 @@ def verify(
     danger, distance, goal, goal_mode, compiled, clip_input, engine :
         As :func:`simulate`.
     chunk : int
-        Runs simulated at once (memory, and the progress bar's unit).
+        Runs simulated at once (memory, and the progress bar's unit; default 2000).
     progress : bool
         A tqdm bar over the runs.
 
     Returns
     -------
     VerificationReport
+
+    Examples
+    --------
+    ``verify(problem, {"u*": policy}, dt=0.01, horizon=10.0, samples=1000)`` and
+    ``verify(problem, {"u*": policy}, settings=VerifySettings(dt=0.01, samples=1000))``
+    run the same check (``clip_input`` default True in both).
     """
+    opts = _verify_options(settings, samples=samples, seed=seed, dt=dt, horizon=horizon,
+                           clip_input=clip_input, chunk=chunk)
+    samples, seed, dt, horizon = opts["samples"], opts["seed"], opts["dt"], opts["horizon"]
+    clip_input, chunk = opts["clip_input"], opts["chunk"]
     check_size(samples, problem.supply.ndim, problem.u_lo.size, dt=dt, horizon=horizon,
                chunk=chunk)
     ctrls: dict[str, Callable[[Array], Array]]

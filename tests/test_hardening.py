@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import densafe.app as app
+import densafe.rundir as rundir
 from densafe.cli import main
 from densafe.synthesis import load
 
@@ -171,7 +172,7 @@ def test_out_is_a_file_under_a_file_or_unwritable(tmp_path, capsys):
 # ---------------------------------------------------------------------- corrupt files
 def _rewrite_manifest(d: Path) -> None:
     man = json.loads((d / "run.json").read_text())
-    app._write_manifest(d, man["run_id"], man["system"], list(man["files"]))
+    rundir._write_manifest(d, man["run_id"], man["system"], list(man["files"]))
 
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "no_value", "foreign"])

@@ -22,7 +22,7 @@ from densafe.grid import Grid
 from densafe.policy import GridPolicy
 from densafe.problem import ControlAffine, QuadraticCost
 from densafe.supply import Gaussian, TruncatedGaussian
-from densafe.systems.toy import KAPPA_TOY, toy_closed_loop, toy_grid, toy_supply
+from densafe.toy import KAPPA_TOY, toy_closed_loop, toy_grid, toy_supply
 
 DYN = ControlAffine.linear([[0.0, 1.0], [-1.0, -0.3]], [[0.0], [1.0]])
 COST = QuadraticCost.lqr(np.diag([1.0, 0.5]), [[1.0]])

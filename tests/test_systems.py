@@ -142,8 +142,8 @@ def test_no_import_circles():
 
 
 def test_library_never_imports_the_app_layer():
-    app_layer = {"densafe.cli", "densafe.app", "densafe.plots", "densafe.bench",
-                 "densafe.__main__"}
+    app_layer = {"densafe.cli", "densafe.app", "densafe.rundir", "densafe.report",
+                 "densafe.figures", "densafe.toy", "densafe.plots", "densafe.__main__"}
     for mod, targets in _graph().items():
         if mod in app_layer:
             continue
@@ -153,9 +153,10 @@ def test_library_never_imports_the_app_layer():
 def test_segway_name_only_in_its_own_files():
     """The generic layer and the other systems never name the Segway (the CLI's
     `densafe segway` alias is the one exception the issue asks for)."""
-    generic = [PKG / f for f in ("app.py", "scenario.py", "verify.py", "plots.py",
+    generic = [PKG / f for f in ("app.py", "rundir.py", "report.py", "figures.py", "toy.py",
+                                 "scenario.py", "verify.py", "plots.py",
                                  "systems/__init__.py", "systems/dubins.py", "systems/acc.py",
-                                 "systems/toy.py", "scenarios/dubins.toml",
+                                 "scenarios/dubins.toml",
                                  "scenarios/acc.toml")]
     for p in generic:
         assert "segway" not in p.read_text().lower(), f"{p.relative_to(ROOT)} names the Segway"

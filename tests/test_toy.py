@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from densafe.app import run_toy
-from densafe.systems.toy import A_TOY, KAPPA_TOY, toy_supply
+from densafe.toy import A_TOY, KAPPA_TOY, run_toy, toy_supply
 
 
 def _closed_form(grid):

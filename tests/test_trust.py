@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 import densafe.app as app
+import densafe.rundir as rundir
 from densafe.cli import main
 from densafe.scenario import SYSTEM_SHA256_KEY, load_scenario
 from densafe.signals import (
@@ -139,7 +140,7 @@ def _forge_system(run: Path, code: str, name: str = "evil.py") -> Path:
     side["parameters"][SYSTEM_SHA256_KEY] = sha
     (run / "result.json").write_text(json.dumps(side))
     man = json.loads((run / "run.json").read_text())
-    app._write_manifest(run, man["run_id"], man["system"], list(man["files"]))
+    rundir._write_manifest(run, man["run_id"], man["system"], list(man["files"]))
     return evil
 
 
@@ -183,7 +184,7 @@ def test_verify_refuses_a_result_of_other_system_code(run_dir, capsys):
     side["parameters"][SYSTEM_SHA256_KEY] = "0" * 64  # computed with another source
     (run_dir / "result.json").write_text(json.dumps(side))
     man = json.loads((run_dir / "run.json").read_text())
-    app._write_manifest(run_dir, man["run_id"], man["system"], list(man["files"]))
+    rundir._write_manifest(run_dir, man["run_id"], man["system"], list(man["files"]))
     assert main(["verify", str(run_dir), "--quiet", "--trust-system-file"]) == 2
     _one_line_error(capsys, "result.npz", SYSTEM_SHA256_KEY)
 
@@ -395,7 +396,7 @@ def test_a_move_cut_short_is_finished_by_the_next_verify(run_dir, planar_run, mo
                                                           capsys):
     old_id = app.read_manifest(run_dir)["run_id"]
     calls = []
-    real = app._fsync_dir
+    real = rundir._fsync_dir
 
     def cut(d):  # _stage's fsync, the commit's first, then the crash after the moves
         calls.append(d)
@@ -403,13 +404,13 @@ def test_a_move_cut_short_is_finished_by_the_next_verify(run_dir, planar_run, mo
             raise OSError(errno.EIO, "Input/output error", str(d))
         real(d)
 
-    monkeypatch.setattr(app, "_fsync_dir", cut)
+    monkeypatch.setattr(rundir, "_fsync_dir", cut)
     assert _run(planar_run / "robot.toml", run_dir) == 2
     _one_line_error(capsys, "finishes the move")
     assert not (run_dir / "run.json").exists()
     staged = list(run_dir.glob(".staging-*"))
     assert len(staged) == 1
-    monkeypatch.setattr(app, "_fsync_dir", real)
+    monkeypatch.setattr(rundir, "_fsync_dir", real)
     assert main(["verify", str(run_dir), "--quiet", "--trust-system-file"]) == 0
     man = app.read_manifest(run_dir)  # whole again, and the new run's
     assert man["run_id"] != old_id and man["run_id"] in staged[0].name
@@ -645,7 +646,7 @@ def test_a_forged_result_names_result_npz(run_dir, capsys):
     arrays["policy"].flat[3] = np.nan
     np.savez(p, **arrays)
     man = json.loads((run_dir / "run.json").read_text())
-    app._write_manifest(run_dir, man["run_id"], man["system"], list(man["files"]))
+    rundir._write_manifest(run_dir, man["run_id"], man["system"], list(man["files"]))
     assert main(["verify", str(run_dir), "--quiet", "--trust-system-file"]) == 2
     _one_line_error(capsys, str(p), "`policy` must be a finite")
 

@@ -89,7 +89,7 @@ from densafe.systems.base import Robot, is_frozen_dataclass
 __all__ = ["SHIPPED_SYSTEMS", "OldSystemModuleWarning", "Robot", "System", "UserCodeError",
            "load_system", "params_to_dict", "file_sha256", "shipped_source"]
 
-_NOT_SYSTEMS = ("toy", "base")  # Fig. 3's density example: a closed loop, not a control problem
+_NOT_SYSTEMS = ("base",)  # the Robot contract, not a robot
 #: The systems shipped in this package, by name: its modules.
 SHIPPED_SYSTEMS: tuple[str, ...] = tuple(sorted(
     m.name for m in pkgutil.iter_modules(__path__)
