@@ -41,7 +41,7 @@ from densafe.errors import EXIT_BAD_INPUT, EXIT_BUG, EXIT_INTERRUPTED, DensafeEr
 from densafe.signals import interrupts_as_flag
 
 #: The commands that run numba kernels (a first run compiles them).
-COMPILING_COMMANDS = frozenset({"bench", "run", "segway", "toy", "verify"})
+COMPILING_COMMANDS = frozenset({"run", "segway", "toy", "verify"})
 
 
 class _Parser(argparse.ArgumentParser):
@@ -148,17 +148,15 @@ def _compile_notice(args: argparse.Namespace) -> None:
               "caches them for the next runs)", file=sys.stderr, flush=True)
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from densafe.bench import bench_hjb, format_table
+#: What ``densafe bench`` says: the benchmarks left the package for ``benchmarks/``.
+BENCH_MOVED = ("densafe bench: the benchmarks are not part of the package any more; run "
+               "`make bench` or `python benchmarks/hjb.py [--repeat N] [--direct-limit S]` "
+               "from a source checkout")
 
-    print("densafe bench hjb: the Segway grid of Sec. V, one process, medians of repeats")
-    rows, info = bench_hjb(repeat=args.repeat, direct_limit=args.direct_limit)
-    print(f"grid {info['grid']} ({info['nodes']} nodes), kappa = {info['kappa']}")
-    print(format_table(rows, baseline="(b) SciPy bicgstab + Jacobi"))
-    print(f"(a) is {info['a_over_b']:.2f}x faster than (b); "
-          f"cold policy iteration (d) takes {info['d_cold_over_b']:.2f}x one (b) solve")
-    print("paper (Sec. IV): direct 218 s, iterative 12.6 s (to 1e-5), same node count")
-    return 0
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    print(BENCH_MOVED, file=sys.stderr)
+    return EXIT_BAD_INPUT
 
 
 def _cmd_toy(args: argparse.Namespace) -> int:
@@ -281,12 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
 
-    b = sub.add_parser("bench", help="benchmarks (hjb: the Segway policy evaluation)")
-    b.add_argument("what", choices=["hjb"],
-                   help="hjb: one policy evaluation on the Segway grid, 4 solvers")
-    b.add_argument("--repeat", type=_positive_int, default=3, help="runs per case (median)")
-    b.add_argument("--direct-limit", type=_positive_float, default=60.0,
-                   help="seconds allowed to SciPy's spsolve before it is stopped")
+    b = sub.add_parser("bench", help="moved: `make bench` or `python benchmarks/hjb.py` "
+                       "(exits 2)", description=BENCH_MOVED)
+    b.add_argument("rest", nargs=argparse.REMAINDER,
+                   help="ignored (the old `hjb --repeat N --direct-limit S`)")
+    for old in ("--repeat", "--direct-limit"):  # the old options: the same line, exit 2
+        b.add_argument(old, default=None, help=argparse.SUPPRESS)
     _debug_flag(b)
     b.set_defaults(func=_cmd_bench)
 

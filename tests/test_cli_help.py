@@ -84,3 +84,14 @@ def test_kernels_compiled_reads_numbas_cache(tmp_path):
                        timeout=600)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["False", "True"]
+
+
+@pytest.mark.parametrize("argv", [["bench"], ["bench", "hjb"], ["bench", "hjb", "--repeat", "2"],
+                                  ["bench", "--direct-limit", "5"]])
+def test_bench_points_to_the_benchmarks_folder(argv, capsys):
+    """`densafe bench` left the package: one line naming `make bench` and the script, exit 2."""
+    assert main(argv) == 2
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and "make bench" in lines[0] and "benchmarks/hjb.py" in lines[0]
