@@ -264,21 +264,8 @@ def _debug_flag(p: argparse.ArgumentParser) -> None:
                    help="on an error, print the traceback after the one-line message")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from densafe.export import FORMATS, PRECISIONS
-    from densafe.plots import FIGURE_FORMATS
-    from densafe.policy import OUTSIDE_MODES
-
-    p = _Parser(
-        prog="densafe", epilog=EXIT_CODES_HELP,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Safe controllers from density functions (Chen, Singletary, Ames).",
-    )
-    p.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--version", action="version", version=f"densafe {__version__}",
-                   help="print the version and exit")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _add_bench(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe bench``: moved to ``benchmarks/`` (one line, exit 2)."""
     b = sub.add_parser("bench", help="moved: `make bench` or `python benchmarks/hjb.py` "
                        "(exits 2)", description=BENCH_MOVED)
     b.add_argument("rest", nargs=argparse.REMAINDER,
@@ -288,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(b)
     b.set_defaults(func=_cmd_bench)
 
+
+def _add_toy(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe toy``: Fig. 3 (:func:`densafe.toy.run_toy`)."""
     t = sub.add_parser("toy", help="Fig. 3: KDE vs characteristics vs adjoint on the toy system")
     t.add_argument("--out", type=Path, default=Path("out/toy"),
                    help="folder for the figure and the numbers (default out/toy)")
@@ -301,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(t)
     t.set_defaults(func=_cmd_toy)
 
+
+def _add_run(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe run``: Algorithm 1, verification, files and figures (:func:`densafe.app.run`)."""
     r = sub.add_parser("run", help="Algorithm 1 on a scenario, then verification and figures")
     r.add_argument("scenario", help="a shipped scenario (see `densafe list`) or a TOML file")
     r.add_argument("--out", type=Path, default=None, help="run folder (default out/NAME)")
@@ -317,6 +310,11 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(r)
     r.set_defaults(func=_cmd_run)
 
+
+def _add_segway(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe segway``: ``densafe run segway`` with its own defaults."""
+    from densafe.plots import FIGURE_FORMATS
+
     s = sub.add_parser("segway", help="the Segway of Sec. V: `densafe run segway`")
     s.add_argument("--config", type=Path, default=None, help="scenario TOML (default: shipped)")
     s.add_argument("--out", type=Path, default=Path("out/segway"),
@@ -331,9 +329,18 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(s)
     s.set_defaults(func=_cmd_segway)
 
+
+def _add_list(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe list``: the shipped scenarios."""
     ls = sub.add_parser("list", help="the shipped scenarios")
     _debug_flag(ls)
     ls.set_defaults(func=_cmd_list)
+
+
+def _add_export(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe export``: the policy as C99 or JSON (:func:`densafe.export.export_policy`)."""
+    from densafe.export import FORMATS, PRECISIONS
+    from densafe.policy import OUTSIDE_MODES
 
     e = sub.add_parser(
         "export", help="write a saved policy as C99 source (NAME.h + NAME.c) or JSON",
@@ -355,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(e)
     e.set_defaults(func=_cmd_export)
 
+
+def _add_init(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe init``: a system and scenario to start from (:mod:`densafe.template`)."""
     i = sub.add_parser("init", help="write NAME.py and NAME.toml: a commented system and "
                        "scenario to start from",
                        description="Write a commented system file NAME.py (a planar robot "
@@ -367,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(i)
     i.set_defaults(func=_cmd_init)
 
+
+def _add_verify(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe verify``: the Monte Carlo check of a run (:func:`densafe.app.run_verify`)."""
     v = sub.add_parser(
         "verify",
         help="Monte Carlo safety check of a run folder (any system)",
@@ -400,6 +413,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs per robustness entry and margin step (default: "
                         "verify.robustness.samples, else the nominal runs up to 1000)")
     v.set_defaults(func=_cmd_verify)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="densafe", epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Safe controllers from density functions (Chen, Singletary, Ames).",
+    )
+    p.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--version", action="version", version=f"densafe {__version__}",
+                   help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_bench(sub)
+    _add_toy(sub)
+    _add_run(sub)
+    _add_segway(sub)
+    _add_list(sub)
+    _add_export(sub)
+    _add_init(sub)
+    _add_verify(sub)
     for cmd in sub.choices.values():  # the exit codes under every `--help`
         cmd.epilog, cmd.formatter_class = EXIT_CODES_HELP, argparse.RawDescriptionHelpFormatter
     return p
