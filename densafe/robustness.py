@@ -340,6 +340,132 @@ def _plants(sc: Any, pert: Perturbation, N: int
     return plants, which
 
 
+class _Loop:
+    """The perturbed closed loop of :func:`simulate_perturbed`: the controller's command,
+    the plants (one per group of runs) with the disturbance, and the applied input."""
+
+    def __init__(self, problem: SafeControlProblem, controller: Callable[[Array], Any],
+                 plist: list[Callable[..., Any]], which: NDArray[np.int64],
+                 w: Array | None, clip_input: bool) -> None:
+        self.controller, self.plist, self.w, self.clip_input = controller, plist, w, clip_input
+        self.m = problem.u_lo.size
+        self.lo, self.hi = problem.u_lo[:, None], problem.u_hi[:, None]
+        self.groups = [np.flatnonzero(which == g) for g in range(len(plist))]
+
+    def command(self, xm: Array) -> Array:
+        u = np.asarray(self.controller(xm), dtype=float).reshape(self.m, xm.shape[1])
+        return np.clip(u, self.lo, self.hi) if self.clip_input else u
+
+    def plant(self, xs: Array, u: Array) -> Array:
+        if len(self.plist) == 1:
+            out = np.asarray(self.plist[0](xs, u), dtype=float)
+        else:
+            out = np.empty_like(xs)
+            for g, idx in enumerate(self.groups):
+                if idx.size:
+                    out[:, idx] = self.plist[g](xs[:, idx], u[:, idx])
+        return out if self.w is None else out + self.w
+
+    def applied(self, u: Array, nu: Array | None) -> Array:
+        if nu is None:
+            return u
+        v = u + nu
+        return np.clip(v, self.lo, self.hi) if self.clip_input else v
+
+    def rk4(self, x: Array, u_app: Array, nu: Array | None, dt: float,
+            per_stage: bool) -> Array:
+        """One RK4 step; ``per_stage``: the controller is evaluated at every stage."""
+        with np.errstate(all="ignore"):
+            if per_stage:
+                k1 = self.plant(x, u_app)
+                xs = x + (0.5 * dt) * k1
+                k2 = self.plant(xs, self.applied(self.command(xs), nu))
+                xs = x + (0.5 * dt) * k2
+                k3 = self.plant(xs, self.applied(self.command(xs), nu))
+                xs = x + dt * k3
+                k4 = self.plant(xs, self.applied(self.command(xs), nu))
+            else:
+                k1 = self.plant(x, u_app)
+                k2 = self.plant(x + (0.5 * dt) * k1, u_app)
+                k3 = self.plant(x + (0.5 * dt) * k2, u_app)
+                k4 = self.plant(x + dt * k3, u_app)
+            xn: Array = x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        return xn
+
+
+class _Sampled:
+    """The command a sampled, held and delayed controller applies at step ``k``."""
+
+    def __init__(self, loop: _Loop, pert: Perturbation, rng: np.random.Generator,
+                 grid: Grid | None) -> None:
+        self.loop, self.pert, self.rng, self.grid = loop, pert, rng, grid
+        self.buf: list[Array] = []
+        self.held: Array | None = None
+
+    def command(self, k: int, x: Array) -> Array:
+        pert = self.pert
+        if pert.per_stage:
+            return self.loop.command(x)
+        if k % pert.hold_steps == 0 or self.held is None:
+            xm = x
+            if pert.noise_std is not None:
+                xm = _wrap(x + pert.noise_std[:, None] * self.rng.standard_normal(x.shape),
+                           self.grid)
+            self.held = self.loop.command(xm)
+        buf = self.buf
+        buf.append(self.held)
+        ucmd = buf[0] if len(buf) <= pert.delay_steps else buf[-1 - pert.delay_steps]
+        if len(buf) > pert.delay_steps + 1:
+            del buf[0]
+        return ucmd
+
+
+class _Record:
+    """What :func:`simulate_perturbed` records of the runs, step by step."""
+
+    def __init__(self, x: Array, judge: _Judge, grid: Grid | None) -> None:
+        N = x.shape[1]
+        self.judge, self.grid = judge, grid
+        d, bad = judge.judge(x)
+        self.clear = d.copy()
+        self.start = bad.copy()
+        self.t_un = np.where(bad, 0.0, -1.0)
+        self.left = _outside(x, grid)
+        self.div = np.zeros(N, dtype=bool)
+        self.goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
+
+    def step(self, k: int, dt: float, x: Array, xn: Array) -> Array:
+        """Record step ``k`` from ``x`` to ``xn``; returns the state the runs go on from (a
+        diverged run stays at its last finite state, wrapped on periodic axes)."""
+        fin = np.all(np.isfinite(xn), axis=0)
+        newdead = ~fin & ~self.div
+        t_un = self.t_un
+        if newdead.any():
+            self.div |= newdead
+            t_un[newdead] = np.where(t_un[newdead] < 0, (k + 1) * dt, t_un[newdead])
+        xn = np.where(fin[None], xn, x)
+        xn = _wrap(xn, self.grid)
+        live = ~self.div
+        d, bad = self.judge.judge(xn)
+        self.clear = np.where(live, np.fmin(self.clear, d), self.clear)
+        new = live & bad & (t_un < 0)
+        t_un[new] = (k + 1) * dt
+        self.left |= live & _outside(xn, self.grid)
+        if self.judge.goal_mode == "ever":
+            self.goal |= live & self.judge.at_goal(xn)
+        return xn
+
+    def any_unsafe(self) -> bool:
+        return bool(np.any((self.t_un >= 0) | self.div))
+
+    def summary(self, x: Array, cost: Array) -> RunSummary:
+        goal = self.judge.at_goal(x) & ~self.div if self.judge.goal_mode == "final" \
+            else self.goal
+        return RunSummary(clearance=self.clear, unsafe=(self.t_un >= 0) | self.div,
+                          start_unsafe=self.start, left_grid=self.left, diverged=self.div,
+                          goal=goal, t_unsafe=self.t_un, cost=cost, final=x)
+
+
 def simulate_perturbed(
     problem: SafeControlProblem,
     controller: Callable[[Array], Any],
@@ -365,115 +491,40 @@ def simulate_perturbed(
     n, N = x0.shape
     m = problem.u_lo.size
     n_steps = _steps(dt, horizon)
-    lo, hi = problem.u_lo[:, None], problem.u_hi[:, None]
     width = np.maximum(problem.u_hi - problem.u_lo, 1e-300)[:, None]
     rng = np.random.default_rng(seed)
     plist = list(plants) if plants is not None else [problem.dynamics]
     which = (np.zeros(N, dtype=np.int64) if plant_of_run is None
              else np.asarray(plant_of_run, dtype=np.int64))
-    groups = [np.flatnonzero(which == g) for g in range(len(plist))]
     w = None
     if pert.disturbance is not None:
         w = pert.disturbance[:, None] * rng.choice([-1.0, 1.0], size=(n, N))
-
-    def command(xm: Array) -> Array:
-        u = np.asarray(controller(xm), dtype=float).reshape(m, xm.shape[1])
-        return np.clip(u, lo, hi) if clip_input else u
-
-    def plant(xs: Array, u: Array) -> Array:
-        if len(plist) == 1:
-            out = np.asarray(plist[0](xs, u), dtype=float)
-        else:
-            out = np.empty_like(xs)
-            for g, idx in enumerate(groups):
-                if idx.size:
-                    out[:, idx] = plist[g](xs[:, idx], u[:, idx])
-        return out if w is None else out + w
-
-    def applied(u: Array, nu: Array | None) -> Array:
-        if nu is None:
-            return u
-        v = u + nu
-        return np.clip(v, lo, hi) if clip_input else v
-
+    loop = _Loop(problem, controller, plist, which, w, clip_input)
+    sampled = _Sampled(loop, pert, rng, grid)
     x = _wrap(np.array(x0, dtype=float), grid)
-    d, bad = judge.judge(x)
-    clear = d.copy()
-    start = bad.copy()
-    t_un = np.where(bad, 0.0, -1.0)
-    left = _outside(x, grid)
-    div = np.zeros(N, dtype=bool)
-    goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
+    rec = _Record(x, judge, grid)
     cost = np.zeros(N)
     jumps = np.zeros(N)
     decay = math.exp(-problem.kappa * dt)
     wt = 1.0
-    buf: list[Array] = []
-    held: Array | None = None
     prev: Array | None = None
     stopped = False
     for k in range(n_steps):
         nu = None if pert.input_std is None else pert.input_std[:, None] * \
             rng.standard_normal((m, N))
-        if pert.per_stage:
-            ucmd = command(x)
-        else:
-            if k % pert.hold_steps == 0 or held is None:
-                xm = x
-                if pert.noise_std is not None:
-                    xm = _wrap(x + pert.noise_std[:, None] * rng.standard_normal((n, N)), grid)
-                held = command(xm)
-            buf.append(held)
-            ucmd = buf[0] if len(buf) <= pert.delay_steps else buf[-1 - pert.delay_steps]
-            if len(buf) > pert.delay_steps + 1:
-                del buf[0]
+        ucmd = sampled.command(k, x)
         if prev is not None:
             with np.errstate(invalid="ignore"):
                 jumps += np.any(np.abs(ucmd - prev) > JUMP_FRACTION * width, axis=0)
         prev = ucmd
-        u_app = applied(ucmd, nu)
+        u_app = loop.applied(ucmd, nu)
         cost += wt * np.asarray(problem.cost(x, u_app), dtype=float).reshape(N) * dt
         wt *= decay
-        with np.errstate(all="ignore"):
-            if pert.per_stage:
-                k1 = plant(x, u_app)
-                xs = x + (0.5 * dt) * k1
-                k2 = plant(xs, applied(command(xs), nu))
-                xs = x + (0.5 * dt) * k2
-                k3 = plant(xs, applied(command(xs), nu))
-                xs = x + dt * k3
-                k4 = plant(xs, applied(command(xs), nu))
-            else:
-                k1 = plant(x, u_app)
-                k2 = plant(x + (0.5 * dt) * k1, u_app)
-                k3 = plant(x + (0.5 * dt) * k2, u_app)
-                k4 = plant(x + dt * k3, u_app)
-            xn = x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-        fin = np.all(np.isfinite(xn), axis=0)
-        newdead = ~fin & ~div
-        if newdead.any():
-            div |= newdead
-            t_un[newdead] = np.where(t_un[newdead] < 0, (k + 1) * dt, t_un[newdead])
-        xn = np.where(fin[None], xn, x)  # a diverged run stays at its last finite state
-        xn = _wrap(xn, grid)
-        live = ~div
-        x = xn
-        d, bad = judge.judge(x)
-        clear = np.where(live, np.fmin(clear, d), clear)
-        new = live & bad & (t_un < 0)
-        t_un[new] = (k + 1) * dt
-        left |= live & _outside(x, grid)
-        if judge.goal_mode == "ever":
-            goal |= live & judge.at_goal(x)
-        if stop_at_unsafe and bool(np.any((t_un >= 0) | div)):
+        x = rec.step(k, dt, x, loop.rk4(x, u_app, nu, dt, pert.per_stage))
+        if stop_at_unsafe and rec.any_unsafe():
             stopped = True
             break
-    if judge.goal_mode == "final":
-        goal = judge.at_goal(x) & ~div
-    runs = RunSummary(clearance=clear, unsafe=(t_un >= 0) | div, start_unsafe=start,
-                      left_grid=left, diverged=div, goal=goal, t_unsafe=t_un, cost=cost,
-                      final=x)
-    return PerturbedRuns(runs, jumps, stopped)
+    return PerturbedRuns(rec.summary(x, cost), jumps, stopped)
 
 
 def summarize(name: str, pr: PerturbedRuns, *, has_distance: bool, has_goal: bool,
