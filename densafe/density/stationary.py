@@ -239,52 +239,14 @@ def density_kde(
         too small); ``info["cost"]`` with ``running_cost``.
     """
     kappa = _check_common(supply, kappa, grid.ndim)
-    if step is None:
-        f: Callable[[Array], Array] | None = _as_closed_loop(dynamics, policy, compiled)
-    else:
-        if dynamics is not None or policy is not None or compiled is not None:
-            raise InvalidArgumentType("give either `step` or `dynamics`/`policy`, not both")
-        f = None
-    f = _check_callables(f, step, method, None, danger)
-    if not (np.isfinite(t_s) and t_s > 0):
-        raise InvalidInput(f"`t_s` must be positive and finite, got {t_s}")
-    if int(substeps) != substeps or substeps < 1:
-        raise InvalidInput(f"`substeps` must be a positive integer, got {substeps!r}")
-    substeps = int(substeps)
-    if n_steps is not None and (int(n_steps) != n_steps or n_steps < 0):
-        raise InvalidInput(f"`n_steps` must be a nonnegative integer, got {n_steps!r}")
-    M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
-    check_steps(float(M) * (1 if step is not None else substeps),
-                f"density_kde: the horizon (`n_steps` = {M:.4g} of `t_s` = {t_s:g}, "
-                f"x `substeps` = {substeps})")
+    f = _kde_closed_loop(dynamics, policy, compiled, step, method, danger)
+    M, substeps = _kde_steps(kappa, t_s, horizon_tol, n_steps, substeps, step is not None)
     n = grid.ndim
     check_memory(16.0 * grid.size, f"density_kde: the density on {grid.size} grid nodes")
     gen = as_generator(rng)
     t0 = time.perf_counter()
-    if x0 is None:
-        if int(n_trajectories) != n_trajectories or n_trajectories < 1:
-            raise InvalidInput(f"`n_trajectories` must be a positive integer, got {n_trajectories}")
-        N = int(n_trajectories)
-        check_memory(8.0 * N * (3 * n + 4),
-                     f"density_kde: `n_trajectories` = {N:.4g} (their initial states, "
-                     f"{n} x {N:.4g} floats, and per-trajectory records)")
-        X0 = supply.sample(N, gen)
-    else:
-        X0 = np.asarray(x0, dtype=float)
-        if X0.ndim != 2 or X0.shape[0] != n:
-            raise InvalidInput(f"`x0` must have shape ({n}, N), got {X0.shape}")
-        N = X0.shape[1]
-    if x0_weights is None:
-        tw = np.ones(N)
-    else:
-        if x0 is None:
-            raise InvalidArgumentType("`x0_weights` needs `x0`")
-        tw = np.asarray(x0_weights, dtype=float)
-        if tw.shape != (N,) or not np.all(np.isfinite(tw)) or np.any(tw < 0) or not tw.sum() > 0:
-            raise InvalidInput(
-                f"`x0_weights` must be {N} finite nonnegative weights, not all zero"
-            )
-        tw = tw * (N / tw.sum())
+    X0, tw = _kde_starts(supply, n, gen, n_trajectories, x0, x0_weights)
+    N = X0.shape[1]
     if bandwidth_cells is not None:
         if bandwidth is not None:
             raise InvalidArgumentType("give `bandwidth` or `bandwidth_cells`, not both")
@@ -305,29 +267,8 @@ def density_kde(
     job = _KdeJob(grid, f, step, supply.total, kappa, t_s, M, substeps, method, wrap, danger,
                   engine, N, B, policy if running_cost is not None else None, running_cost)
     rho = np.zeros(grid.shape)
-    outflow = 0.0
-    n_danger = 0
-    offenders: list[tuple[int, float]] = []
-    mode = "streamed"
-    for a, b in it:
-        check_interrupt()  # Ctrl-C / SIGTERM: stop here (densafe.signals)
-        if h is None:
-            if 8.0 * n * (b - a) * (M + 1) * 4 <= max_chunk_bytes:
-                h, out, sim = job.held(X0[:, a:b], tw[a:b], a, rho)
-                mode = "held pilot, then streamed"
-            else:
-                h = job.moments_bandwidth(X0[:, a:b], tw[a:b], a)
-                out, sim = job.stream(X0[:, a:b], tw[a:b], a, h, rho)
-                mode = "pilot simulated twice (moments, then scatter), then streamed"
-        else:
-            out, sim = job.stream(X0[:, a:b], tw[a:b], a, h, rho)
-        outflow += out
-        if sim.entered is not None and sim.first is not None:
-            hit = np.flatnonzero(sim.entered)
-            n_danger += int(hit.size)
-            for i in hit[: max(0, MAX_REPORTED - len(offenders))]:
-                offenders.append((int(i) + a, float(sim.first[i])))
-    assert h is not None
+    h, outflow, n_danger, offenders, mode = _kde_chunks(job, it, X0, tw, h, rho,
+                                                        max_chunk_bytes)
     expected = supply.total / kappa
     deposited = float(job.mass_sum(tw))  # = Phi_+ captured / kappa
     captured = float(kappa * deposited / supply.total)
@@ -358,6 +299,104 @@ def density_kde(
         mass_check=check,
         n_danger_trajectories=n_danger if danger is not None else None,
     )
+
+
+def _kde_closed_loop(dynamics: Any, policy: Any, compiled: Any, step: Any, method: str,
+                     danger: Any) -> Callable[[Array], Array] | None:
+    """:func:`density_kde`'s closed loop ``f`` (None with a black-box ``step``), checked."""
+    if step is None:
+        f: Callable[[Array], Array] | None = _as_closed_loop(dynamics, policy, compiled)
+    else:
+        if dynamics is not None or policy is not None or compiled is not None:
+            raise InvalidArgumentType("give either `step` or `dynamics`/`policy`, not both")
+        f = None
+    return _check_callables(f, step, method, None, danger)
+
+
+def _kde_steps(kappa: float, t_s: float, horizon_tol: float, n_steps: int | None,
+               substeps: int, black_box: bool) -> tuple[int, int]:
+    """:func:`density_kde`'s horizon ``M`` (samples per trajectory after the first) and
+    ``substeps``, checked (``t_s``, ``substeps``, ``n_steps`` and the step count)."""
+    if not (np.isfinite(t_s) and t_s > 0):
+        raise InvalidInput(f"`t_s` must be positive and finite, got {t_s}")
+    if int(substeps) != substeps or substeps < 1:
+        raise InvalidInput(f"`substeps` must be a positive integer, got {substeps!r}")
+    substeps = int(substeps)
+    if n_steps is not None and (int(n_steps) != n_steps or n_steps < 0):
+        raise InvalidInput(f"`n_steps` must be a nonnegative integer, got {n_steps!r}")
+    M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
+    check_steps(float(M) * (1 if black_box else substeps),
+                f"density_kde: the horizon (`n_steps` = {M:.4g} of `t_s` = {t_s:g}, "
+                f"x `substeps` = {substeps})")
+    return M, substeps
+
+
+def _kde_starts(supply: Supply, n: int, gen: np.random.Generator, n_trajectories: int,
+                x0: ArrayLike | None, x0_weights: ArrayLike | None) -> tuple[Array, Array]:
+    """:func:`density_kde`'s initial states ``(n, N)`` (``x0``, or drawn from the supply)
+    and their relative weights ``(N,)``, normalized to sum to ``N``."""
+    if x0 is None:
+        if int(n_trajectories) != n_trajectories or n_trajectories < 1:
+            raise InvalidInput(f"`n_trajectories` must be a positive integer, got {n_trajectories}")
+        N = int(n_trajectories)
+        check_memory(8.0 * N * (3 * n + 4),
+                     f"density_kde: `n_trajectories` = {N:.4g} (their initial states, "
+                     f"{n} x {N:.4g} floats, and per-trajectory records)")
+        X0 = supply.sample(N, gen)
+    else:
+        X0 = np.asarray(x0, dtype=float)
+        if X0.ndim != 2 or X0.shape[0] != n:
+            raise InvalidInput(f"`x0` must have shape ({n}, N), got {X0.shape}")
+        N = X0.shape[1]
+    if x0_weights is None:
+        tw = np.ones(N)
+    else:
+        if x0 is None:
+            raise InvalidArgumentType("`x0_weights` needs `x0`")
+        tw = np.asarray(x0_weights, dtype=float)
+        if tw.shape != (N,) or not np.all(np.isfinite(tw)) or np.any(tw < 0) or not tw.sum() > 0:
+            raise InvalidInput(
+                f"`x0_weights` must be {N} finite nonnegative weights, not all zero"
+            )
+        tw = tw * (N / tw.sum())
+    return X0, tw
+
+
+def _kde_chunks(job: _KdeJob, chunks: Any, X0: Array, tw: Array, h: Array | None,
+                rho: Array, max_chunk_bytes: float
+                ) -> tuple[Array, float, int, list[tuple[int, float]], str]:
+    """Simulate and scatter every chunk ``(a, b)`` of trajectories into ``rho``.
+
+    With no bandwidth ``h`` yet, the first chunk (the pilot) gives it: held in memory if it
+    fits in ``max_chunk_bytes``, else simulated twice. Returns ``h``, the mass that left the
+    grid, the number of trajectories that entered the danger set, the first few of them
+    ``(trajectory, time)`` and how the pilot was run.
+    """
+    n, M = X0.shape[0], job.M
+    outflow = 0.0
+    n_danger = 0
+    offenders: list[tuple[int, float]] = []
+    mode = "streamed"
+    for a, b in chunks:
+        check_interrupt()  # Ctrl-C / SIGTERM: stop here (densafe.signals)
+        if h is None:
+            if 8.0 * n * (b - a) * (M + 1) * 4 <= max_chunk_bytes:
+                h, out, sim = job.held(X0[:, a:b], tw[a:b], a, rho)
+                mode = "held pilot, then streamed"
+            else:
+                h = job.moments_bandwidth(X0[:, a:b], tw[a:b], a)
+                out, sim = job.stream(X0[:, a:b], tw[a:b], a, h, rho)
+                mode = "pilot simulated twice (moments, then scatter), then streamed"
+        else:
+            out, sim = job.stream(X0[:, a:b], tw[a:b], a, h, rho)
+        outflow += out
+        if sim.entered is not None and sim.first is not None:
+            hit = np.flatnonzero(sim.entered)
+            n_danger += int(hit.size)
+            for i in hit[: max(0, MAX_REPORTED - len(offenders))]:
+                offenders.append((int(i) + a, float(sim.first[i])))
+    assert h is not None
+    return h, outflow, n_danger, offenders, mode
 
 
 #: Time steps scattered together by :func:`density_kde` (per chunk of trajectories).

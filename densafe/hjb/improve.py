@@ -432,152 +432,208 @@ def probe_affine_quadratic(
     -------
     ProbeResult
     """
-    lo = np.asarray(u_lo, dtype=float)
-    hi = np.asarray(u_hi, dtype=float)
-    n = x.shape[0]
-    shape = x.shape[1:]
-    N = int(np.prod(shape)) if shape else 1
-    m = lo.size
-    origin = 0.5 * (lo + hi)
-    half = 0.5 * (hi - lo)
-    free = [j for j in range(m) if half[j] > 0]
-    n_eval = 0
+    pr = _Probe(x, dynamics, cost, u_lo, u_hi)
+    fault = pr.start() or pr.faces() or pr.pairs() or pr.random(samples, seed)
+    if fault is not None:
+        return pr.fail(fault)
+    dF, nodeF, dC, nodeC = pr.relative_defects()
+    at = _node_text(pr.shape)
+    if not dF <= rtol:
+        return pr.fail(f"F is not affine in u: relative defect {dF:.2g} > {rtol:g} at node "
+                       f"{at(nodeF)}", dF, dC)
+    if not dC <= rtol:
+        return pr.fail(f"C is not quadratic in u: relative defect {dC:.2g} > {rtol:g} at node "
+                       f"{at(nodeC)}", dF, dC)
+    fault = pr.curvature(rtol, at)
+    if fault is not None:
+        return pr.fail(fault, dF, dC)
+    model = AffineQuadraticModel(pr.origin, np.ascontiguousarray(pr.F0), pr.G,
+                                 np.ascontiguousarray(pr.C0), pr.g, pr.R, pr.shape)
+    return ProbeResult(
+        model,
+        f"F affine and C quadratic in u to relative defects {dF:.1e}, {dC:.1e} "
+        f"({pr.n_eval} probe evaluations)",
+        dF, dC, pr.n_eval,
+    )
 
-    def ev(w: Array) -> tuple[Array, Array] | str:
+
+class _Probe:
+    """The probe points of :func:`probe_affine_quadratic`, the coefficients they give and
+    the largest defects of the identities so far.
+
+    Each phase (:meth:`start`, :meth:`faces`, :meth:`pairs`, :meth:`random`) returns None,
+    or the reason why ``F`` or ``C`` is not usable at a probe input. Only the largest
+    absolute defect per component of ``F`` (and its node) and of ``C`` are kept, not
+    full-grid defect arrays.
+    """
+
+    def __init__(self, x: Array, dynamics: Dynamics, cost: Cost, u_lo: Array,
+                 u_hi: Array) -> None:
+        lo = np.asarray(u_lo, dtype=float)
+        hi = np.asarray(u_hi, dtype=float)
+        self.x, self.dynamics, self.cost = x, dynamics, cost
+        self.n = x.shape[0]
+        self.shape: tuple[int, ...] = x.shape[1:]
+        self.N = int(np.prod(self.shape)) if self.shape else 1
+        self.m = lo.size
+        self.origin = 0.5 * (lo + hi)
+        self.half = 0.5 * (hi - lo)
+        self.free = [j for j in range(self.m) if self.half[j] > 0]
+        self.n_eval = 0
+        n, m, N = self.n, self.m, self.N
+        self.G = np.zeros((n, m, N))
+        self.g = np.zeros((m, N))
+        self.R = np.zeros((m, m, N))
+        self.defF = np.full(n, -1.0)
+        self.nodeF_k = np.zeros(n, dtype=np.int64)
+        self.defC = [-1.0, 0.0]
+        # set by start(): F and C at the centre, the scales of their values
+        self.F0: Array
+        self.C0: Array
+        self.scale_F: Array
+        self.scale_C: float
+
+    def ev(self, w: Array) -> tuple[Array, Array] | str:
         """F, C at ``origin + w`` (w (m, N)), flattened, or a reason why not usable."""
-        nonlocal n_eval
-        n_eval += 1
-        u = (origin[:, None] + w).reshape((m,) + shape)
-        F = np.asarray(dynamics(x, u), dtype=float)
-        C = np.asarray(cost(x, u), dtype=float)
-        if F.shape != x.shape or C.shape != shape:
+        self.n_eval += 1
+        u = (self.origin[:, None] + w).reshape((self.m,) + self.shape)
+        F = np.asarray(self.dynamics(self.x, u), dtype=float)
+        C = np.asarray(self.cost(self.x, u), dtype=float)
+        if F.shape != self.x.shape or C.shape != self.shape:
             return "F or C returned a wrong shape at a probe input"
         if not (np.all(np.isfinite(F)) and np.all(np.isfinite(C))):
             return "F or C returned a non-finite value at a probe input in the box"
-        return F.reshape(n, N), C.reshape(N)
+        return F.reshape(self.n, self.N), C.reshape(self.N)
 
-    def fail(msg: str, dF: float = np.inf, dC: float = np.inf) -> ProbeResult:
-        return ProbeResult(None, msg, dF, dC, n_eval)
+    def fail(self, msg: str, dF: float = np.inf, dC: float = np.inf) -> ProbeResult:
+        return ProbeResult(None, msg, dF, dC, self.n_eval)
 
-    def unit(j: int, s: float) -> Array:
-        w = np.zeros((m, N))
+    def unit(self, j: int, s: float) -> Array:
+        w = np.zeros((self.m, self.N))
         w[j] = s
         return w
 
-    zero = np.zeros((m, N))
-    r0 = ev(zero)
-    if isinstance(r0, str):
-        return fail(r0)
-    F0, C0 = r0
-    G = np.zeros((n, m, N))
-    g = np.zeros((m, N))
-    R = np.zeros((m, m, N))
-    scale_F = np.abs(F0).max(axis=1)
-    scale_C = float(np.abs(C0).max())
-    # the largest absolute defect per component of F (and its node) and of C, kept as the
-    # probes go (no full-grid defect arrays are kept)
-    defF = np.full(n, -1.0)
-    nodeF_k = np.zeros(n, dtype=np.int64)
-    defC = [-1.0, 0.0]
-
-    def add_F(d: Array) -> None:
+    def add_F(self, d: Array) -> None:
         k = np.argmax(d, axis=1)
-        v = d[np.arange(n), k]
-        new = v > defF
-        defF[new] = v[new]
-        nodeF_k[new] = k[new]
+        v = d[np.arange(self.n), k]
+        new = v > self.defF
+        self.defF[new] = v[new]
+        self.nodeF_k[new] = k[new]
 
-    def add_C(d: Array) -> None:
+    def add_C(self, d: Array) -> None:
         k = int(np.argmax(d))
-        if d[k] > defC[0]:
-            defC[0], defC[1] = float(d[k]), k
-    for j in free:
-        rp, rm = ev(unit(j, half[j])), ev(unit(j, -half[j]))
-        if isinstance(rp, str):
-            return fail(rp)
-        if isinstance(rm, str):
-            return fail(rm)
-        (Fp, Cp), (Fm, Cm) = rp, rm
-        G[:, j] = (Fp - Fm) / (2 * half[j])
-        g[j] = (Cp - Cm) / (2 * half[j])
-        R[j, j] = (Cp + Cm - 2 * C0) / (2 * half[j] ** 2)
-        add_F(np.abs(Fp + Fm - 2 * F0))
-        scale_F = np.maximum(scale_F, np.maximum(np.abs(Fp).max(axis=1), np.abs(Fm).max(axis=1)))
-        scale_C = max(scale_C, float(np.abs(Cp).max()), float(np.abs(Cm).max()))
-        del Fp, Fm, Cp, Cm, rp, rm
-    for i, j in itertools.combinations(free, 2):
-        w = unit(i, half[i]) + unit(j, half[j])
-        r = ev(w)
-        if isinstance(r, str):
-            return fail(r)
-        Fij, Cij = r
-        add_F(np.abs(Fij - F0 - G[:, i] * half[i] - G[:, j] * half[j]))
-        R[i, j] = R[j, i] = (
-            Cij - C0 - g[i] * half[i] - g[j] * half[j] - R[i, i] * half[i] ** 2
-            - R[j, j] * half[j] ** 2
-        ) / (2 * half[i] * half[j])
-        scale_F = np.maximum(scale_F, np.abs(Fij).max(axis=1))
-        scale_C = max(scale_C, float(np.abs(Cij).max()))
-        del Fij, Cij, r
-    rng = np.random.default_rng(seed)
-    for _ in range(samples):
-        w = rng.uniform(-1.0, 1.0, (m, N)) * half[:, None]
-        r = ev(w)
-        if isinstance(r, str):
-            return fail(r)
-        Fs, Cs = r
-        add_F(np.abs(Fs - F0 - np.einsum("kjN,jN->kN", G, w)))
-        pred = C0 + np.einsum("jN,jN->N", g, w) + np.einsum("iN,ijN,jN->N", w, R, w)
-        add_C(np.abs(Cs - pred))
-        scale_F = np.maximum(scale_F, np.abs(Fs).max(axis=1))
-        scale_C = max(scale_C, float(np.abs(Cs).max()))
-        del Fs, Cs, r, pred, w
+        if d[k] > self.defC[0]:
+            self.defC[0], self.defC[1] = float(d[k]), k
 
-    # relative defects: component k of F against max|F_k|, C against max|C|
-    tiny = np.finfo(float).tiny
-    dF, nodeF = 0.0, 0
-    relF = defF / np.maximum(scale_F, tiny)
-    if relF.size and float(relF.max()) > 0.0:
-        k = int(np.argmax(relF))
-        dF, nodeF = float(relF[k]), int(nodeF_k[k])
-    dC, nodeC = 0.0, 0
-    if defC[0] > 0.0:
-        dC, nodeC = float(defC[0]) / max(scale_C, tiny), int(defC[1])
-    at = _node_text(shape)
-    if not dF <= rtol:
-        return fail(f"F is not affine in u: relative defect {dF:.2g} > {rtol:g} at node "
-                    f"{at(nodeF)}", dF, dC)
-    if not dC <= rtol:
-        return fail(f"C is not quadratic in u: relative defect {dC:.2g} > {rtol:g} at node "
-                    f"{at(nodeC)}", dF, dC)
-    # curvature, to the resolution of the second differences
-    for j in range(m):
-        if j not in free:
-            R[j, j] = 1.0  # a fixed input: w_j = 0 is forced by the box, any R_jj > 0 will do
-    if free:
-        res_R = rtol * max(scale_C, tiny) / float(np.min(half[free]) ** 2)
+    def scale(self, F: Array, C: Array) -> None:
+        self.scale_F = np.maximum(self.scale_F, np.abs(F).max(axis=1))
+        self.scale_C = max(self.scale_C, float(np.abs(C).max()))
+
+    def start(self) -> str | None:
+        """The centre of the box: ``F_0``, ``C_0`` and the first scales."""
+        r0 = self.ev(np.zeros((self.m, self.N)))
+        if isinstance(r0, str):
+            return r0
+        self.F0, self.C0 = r0
+        self.scale_F = np.abs(self.F0).max(axis=1)
+        self.scale_C = float(np.abs(self.C0).max())
+        return None
+
+    def faces(self) -> str | None:
+        """``u_c +- h_j e_j``: ``G_j``, ``g_j``, ``R_jj`` and the defect of ``F``'s
+        second difference."""
+        F0, C0, half = self.F0, self.C0, self.half
+        for j in self.free:
+            rp, rm = self.ev(self.unit(j, half[j])), self.ev(self.unit(j, -half[j]))
+            if isinstance(rp, str):
+                return rp
+            if isinstance(rm, str):
+                return rm
+            (Fp, Cp), (Fm, Cm) = rp, rm
+            self.G[:, j] = (Fp - Fm) / (2 * half[j])
+            self.g[j] = (Cp - Cm) / (2 * half[j])
+            self.R[j, j] = (Cp + Cm - 2 * C0) / (2 * half[j] ** 2)
+            self.add_F(np.abs(Fp + Fm - 2 * F0))
+            self.scale_F = np.maximum(self.scale_F, np.maximum(np.abs(Fp).max(axis=1),
+                                                               np.abs(Fm).max(axis=1)))
+            self.scale_C = max(self.scale_C, float(np.abs(Cp).max()), float(np.abs(Cm).max()))
+            del Fp, Fm, Cp, Cm, rp, rm
+        return None
+
+    def pairs(self) -> str | None:
+        """``u_c + h_i e_i + h_j e_j``, ``i < j``: ``R_ij`` and the defect of ``F``."""
+        F0, C0, half, G, g, R = self.F0, self.C0, self.half, self.G, self.g, self.R
+        for i, j in itertools.combinations(self.free, 2):
+            w = self.unit(i, half[i]) + self.unit(j, half[j])
+            r = self.ev(w)
+            if isinstance(r, str):
+                return r
+            Fij, Cij = r
+            self.add_F(np.abs(Fij - F0 - G[:, i] * half[i] - G[:, j] * half[j]))
+            R[i, j] = R[j, i] = (
+                Cij - C0 - g[i] * half[i] - g[j] * half[j] - R[i, i] * half[i] ** 2
+                - R[j, j] * half[j] ** 2
+            ) / (2 * half[i] * half[j])
+            self.scale(Fij, Cij)
+            del Fij, Cij, r
+        return None
+
+    def random(self, samples: int, seed: int) -> str | None:
+        """``samples`` uniform inputs per node: the defects of ``F`` and ``C``."""
+        rng = np.random.default_rng(seed)
+        for _ in range(samples):
+            w = rng.uniform(-1.0, 1.0, (self.m, self.N)) * self.half[:, None]
+            r = self.ev(w)
+            if isinstance(r, str):
+                return r
+            Fs, Cs = r
+            self.add_F(np.abs(Fs - self.F0 - np.einsum("kjN,jN->kN", self.G, w)))
+            pred = self.C0 + np.einsum("jN,jN->N", self.g, w) + np.einsum(
+                "iN,ijN,jN->N", w, self.R, w)
+            self.add_C(np.abs(Cs - pred))
+            self.scale(Fs, Cs)
+            del Fs, Cs, r, pred, w
+        return None
+
+    def relative_defects(self) -> tuple[float, int, float, int]:
+        """``(dF, node, dC, node)``: component ``k`` of F against ``max|F_k|``, C against
+        ``max|C|``."""
+        tiny = np.finfo(float).tiny
+        dF, nodeF = 0.0, 0
+        relF = self.defF / np.maximum(self.scale_F, tiny)
+        if relF.size and float(relF.max()) > 0.0:
+            k = int(np.argmax(relF))
+            dF, nodeF = float(relF[k]), int(self.nodeF_k[k])
+        dC, nodeC = 0.0, 0
+        if self.defC[0] > 0.0:
+            dC, nodeC = float(self.defC[0]) / max(self.scale_C, tiny), int(self.defC[1])
+        return dF, nodeF, dC, nodeC
+
+    def curvature(self, rtol: float, at: Callable[[int], str]) -> str | None:
+        """Check ``R`` to the resolution of the second differences (and set a fixed input's
+        ``R_jj`` to 1, a linear cost's ``|R| <= resolution`` to 0); None when usable."""
+        R, free, m = self.R, self.free, self.m
+        for j in range(m):
+            if j not in free:
+                R[j, j] = 1.0  # a fixed input: w_j = 0 is forced by the box, any R_jj > 0 will do
+        if not free:
+            return None
+        tiny = np.finfo(float).tiny
+        res_R = rtol * max(self.scale_C, tiny) / float(np.min(self.half[free]) ** 2)
         if m == 1:
             if np.any(R[0, 0] < -res_R):
                 k = int(np.argmin(R[0, 0]))
-                return fail(f"C is concave in u at node {at(k)} (R = {R[0, 0, k]:.3g})", dF, dC)
+                return f"C is concave in u at node {at(k)} (R = {R[0, 0, k]:.3g})"
             R[0, 0] = np.where(np.abs(R[0, 0]) <= res_R, 0.0, R[0, 0])
         else:
             sub = np.moveaxis(R[np.ix_(free, free)], -1, 0)
             lam = np.linalg.eigvalsh(sub)[:, 0]
             if np.any(lam <= res_R):
                 k = int(np.argmin(lam))
-                return fail(f"C is not strictly convex in u at node {at(k)} (smallest "
-                            f"eigenvalue of R {lam[k]:.3g}): the exact step for m > 1 needs "
-                            f"R positive definite", dF, dC)
-    a = F0
-    model = AffineQuadraticModel(origin, np.ascontiguousarray(a), G, np.ascontiguousarray(C0),
-                                 g, R, shape)
-    return ProbeResult(
-        model,
-        f"F affine and C quadratic in u to relative defects {dF:.1e}, {dC:.1e} "
-        f"({n_eval} probe evaluations)",
-        dF, dC, n_eval,
-    )
+                return (f"C is not strictly convex in u at node {at(k)} (smallest "
+                        f"eigenvalue of R {lam[k]:.3g}): the exact step for m > 1 needs "
+                        f"R positive definite")
+        return None
 
 
 def _node_text(shape: tuple[int, ...]) -> Callable[[int], str]:
