@@ -315,3 +315,33 @@ def test_the_compiled_engine_on_threads_is_bit_equal_to_one_thread(monkeypatch):
         for f in dataclasses.fields(a):
             np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name),
                                           err_msg=f"{nm}: {f.name}")
+
+
+def test_verify_takes_the_scenarios_verify_settings():
+    """`settings=VerifySettings(...)` is the keywords' check, field for field; a keyword
+    beside it replaces its field; without it `dt` and `horizon` must be given."""
+    from densafe.scenario import VerifySettings
+
+    prob = _line_problem()
+    ctrl = {"slow": lambda x: np.full((1, x.shape[1]), 0.1),
+            "fast": lambda x: np.full((1, x.shape[1]), 0.6)}
+    vs = VerifySettings(samples=150, seed=4, dt=0.02, horizon=2.0, chunk=40, clip_input=False)
+    by_kw = verify(prob, ctrl, samples=150, seed=4, dt=0.02, horizon=2.0, chunk=40,
+                   clip_input=False).to_dict()
+    by_settings = verify(prob, ctrl, settings=vs).to_dict()
+    for d in (by_kw, by_settings):
+        for r in d["controllers"].values():
+            r.pop("wall_s", None)
+    assert by_settings == by_kw
+    assert by_settings["samples"] == 150 and by_settings["clip_input"] is False
+    # "fast" reaches x0 + 1.2 > 1 in 2 s (x0 in [-0.1, 0.1]), x0 + 0.3 < 1 in 0.5 s
+    over = verify(prob, ctrl, settings=vs, samples=20, horizon=0.5).to_dict()
+    assert over["samples"] == 20 and over["horizon"] == 0.5 and over["dt"] == 0.02
+    assert over["controllers"]["fast"]["n_unsafe"] == 0
+    assert by_settings["controllers"]["fast"]["n_unsafe"] == 150
+    with pytest.raises(TypeError, match="`dt`"):
+        verify(prob, ctrl, samples=10, horizon=1.0)
+    with pytest.raises(TypeError, match="`horizon`"):
+        verify(prob, ctrl, samples=10, dt=0.1)
+    with pytest.raises(TypeError, match="`settings`"):
+        verify(prob, ctrl, settings={"dt": 0.1})
