@@ -1108,9 +1108,10 @@ def verify(
 
     Examples
     --------
-    ``verify(problem, {"u*": policy}, dt=0.01, horizon=10.0, samples=1000)`` and
-    ``verify(problem, {"u*": policy}, settings=VerifySettings(dt=0.01, samples=1000))``
-    run the same check (``clip_input`` default True in both).
+    ``verify(problem, {"u*": policy}, dt=0.01, horizon=10.0, samples=1000, seed=0)`` and
+    ``verify(problem, {"u*": policy}, settings=VerifySettings(dt=0.01, horizon=10.0,
+    samples=1000, seed=0))`` run the same check. The defaults differ where the scenario's
+    do: ``VerifySettings().seed`` is 12345, the keyword's default 0.
     """
     opts = _verify_options(settings, samples=samples, seed=seed, dt=dt, horizon=horizon,
                            clip_input=clip_input, chunk=chunk)
