@@ -47,8 +47,7 @@ from densafe.errors import (
     EXIT_OK,
     InvalidInput,
 )
-from densafe.figures import representative_runs
-from densafe.figures import write_figures as _figures
+from densafe.figures import representative_runs, write_figures
 from densafe.io import (
     MANIFEST,
     atomic_write_json,
@@ -384,7 +383,7 @@ def _write_set(rr: ResolvedRun, res: SynthesisResult, ver: dict[str, Any], stagi
     sha = sc.system.source_sha256
     atomic_write_json(staging / "scenario.json",
                       {"run_id": run_id, SYSTEM_SHA256_KEY: sha} | sc.to_dict())
-    figs = _figures(rr, res, staging, figure_format) if figures else []
+    figs = write_figures(rr, res, staging, figure_format) if figures else []
     atomic_write_json(staging / "verify.json", {"run_id": run_id} | ver)
     report = {
         "run_id": run_id,
