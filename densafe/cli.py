@@ -41,7 +41,7 @@ from densafe.errors import EXIT_BAD_INPUT, EXIT_BUG, EXIT_INTERRUPTED, DensafeEr
 from densafe.signals import interrupts_as_flag
 
 #: The commands that run numba kernels (a first run compiles them).
-COMPILING_COMMANDS = frozenset({"bench", "run", "segway", "toy", "verify"})
+COMPILING_COMMANDS = frozenset({"run", "segway", "toy", "verify"})
 
 
 class _Parser(argparse.ArgumentParser):
@@ -148,21 +148,19 @@ def _compile_notice(args: argparse.Namespace) -> None:
               "caches them for the next runs)", file=sys.stderr, flush=True)
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from densafe.bench import bench_hjb, format_table
+#: What ``densafe bench`` says: the benchmarks left the package for ``benchmarks/``.
+BENCH_MOVED = ("densafe bench: the benchmarks are not part of the package any more; run "
+               "`make bench` or `python benchmarks/hjb.py [--repeat N] [--direct-limit S]` "
+               "from a source checkout")
 
-    print("densafe bench hjb: the Segway grid of Sec. V, one process, medians of repeats")
-    rows, info = bench_hjb(repeat=args.repeat, direct_limit=args.direct_limit)
-    print(f"grid {info['grid']} ({info['nodes']} nodes), kappa = {info['kappa']}")
-    print(format_table(rows, baseline="(b) SciPy bicgstab + Jacobi"))
-    print(f"(a) is {info['a_over_b']:.2f}x faster than (b); "
-          f"cold policy iteration (d) takes {info['d_cold_over_b']:.2f}x one (b) solve")
-    print("paper (Sec. IV): direct 218 s, iterative 12.6 s (to 1e-5), same node count")
-    return 0
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    print(BENCH_MOVED, file=sys.stderr)
+    return EXIT_BAD_INPUT
 
 
 def _cmd_toy(args: argparse.Namespace) -> int:
-    from densafe.app import run_toy
+    from densafe.toy import run_toy
 
     res = run_toy(
         args.out, samples=args.samples, seed=args.seed, grid_n=args.grid,
@@ -266,30 +264,20 @@ def _debug_flag(p: argparse.ArgumentParser) -> None:
                    help="on an error, print the traceback after the one-line message")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from densafe.export import FORMATS, PRECISIONS
-    from densafe.plots import FIGURE_FORMATS
-    from densafe.policy import OUTSIDE_MODES
-
-    p = _Parser(
-        prog="densafe", epilog=EXIT_CODES_HELP,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Safe controllers from density functions (Chen, Singletary, Ames).",
-    )
-    p.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--version", action="version", version=f"densafe {__version__}",
-                   help="print the version and exit")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    b = sub.add_parser("bench", help="benchmarks (hjb: the Segway policy evaluation)")
-    b.add_argument("what", choices=["hjb"],
-                   help="hjb: one policy evaluation on the Segway grid, 4 solvers")
-    b.add_argument("--repeat", type=_positive_int, default=3, help="runs per case (median)")
-    b.add_argument("--direct-limit", type=_positive_float, default=60.0,
-                   help="seconds allowed to SciPy's spsolve before it is stopped")
+def _add_bench(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe bench``: moved to ``benchmarks/`` (one line, exit 2)."""
+    b = sub.add_parser("bench", help="moved: `make bench` or `python benchmarks/hjb.py` "
+                       "(exits 2)", description=BENCH_MOVED)
+    b.add_argument("rest", nargs=argparse.REMAINDER,
+                   help="ignored (the old `hjb --repeat N --direct-limit S`)")
+    for old in ("--repeat", "--direct-limit"):  # the old options: the same line, exit 2
+        b.add_argument(old, default=None, help=argparse.SUPPRESS)
     _debug_flag(b)
     b.set_defaults(func=_cmd_bench)
 
+
+def _add_toy(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe toy``: Fig. 3 (:func:`densafe.toy.run_toy`)."""
     t = sub.add_parser("toy", help="Fig. 3: KDE vs characteristics vs adjoint on the toy system")
     t.add_argument("--out", type=Path, default=Path("out/toy"),
                    help="folder for the figure and the numbers (default out/toy)")
@@ -303,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(t)
     t.set_defaults(func=_cmd_toy)
 
+
+def _add_run(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe run``: Algorithm 1, verification, files and figures (:func:`densafe.app.run`)."""
     r = sub.add_parser("run", help="Algorithm 1 on a scenario, then verification and figures")
     r.add_argument("scenario", help="a shipped scenario (see `densafe list`) or a TOML file")
     r.add_argument("--out", type=Path, default=None, help="run folder (default out/NAME)")
@@ -319,6 +310,11 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(r)
     r.set_defaults(func=_cmd_run)
 
+
+def _add_segway(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe segway``: ``densafe run segway`` with its own defaults."""
+    from densafe.plots import FIGURE_FORMATS
+
     s = sub.add_parser("segway", help="the Segway of Sec. V: `densafe run segway`")
     s.add_argument("--config", type=Path, default=None, help="scenario TOML (default: shipped)")
     s.add_argument("--out", type=Path, default=Path("out/segway"),
@@ -333,9 +329,18 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(s)
     s.set_defaults(func=_cmd_segway)
 
+
+def _add_list(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe list``: the shipped scenarios."""
     ls = sub.add_parser("list", help="the shipped scenarios")
     _debug_flag(ls)
     ls.set_defaults(func=_cmd_list)
+
+
+def _add_export(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe export``: the policy as C99 or JSON (:func:`densafe.export.export_policy`)."""
+    from densafe.export import FORMATS, PRECISIONS
+    from densafe.policy import OUTSIDE_MODES
 
     e = sub.add_parser(
         "export", help="write a saved policy as C99 source (NAME.h + NAME.c) or JSON",
@@ -357,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(e)
     e.set_defaults(func=_cmd_export)
 
+
+def _add_init(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe init``: a system and scenario to start from (:mod:`densafe.template`)."""
     i = sub.add_parser("init", help="write NAME.py and NAME.toml: a commented system and "
                        "scenario to start from",
                        description="Write a commented system file NAME.py (a planar robot "
@@ -369,6 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_flag(i)
     i.set_defaults(func=_cmd_init)
 
+
+def _add_verify(sub: argparse._SubParsersAction[_Parser]) -> None:
+    """``densafe verify``: the Monte Carlo check of a run (:func:`densafe.app.run_verify`)."""
     v = sub.add_parser(
         "verify",
         help="Monte Carlo safety check of a run folder (any system)",
@@ -402,6 +413,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs per robustness entry and margin step (default: "
                         "verify.robustness.samples, else the nominal runs up to 1000)")
     v.set_defaults(func=_cmd_verify)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="densafe", epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Safe controllers from density functions (Chen, Singletary, Ames).",
+    )
+    p.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--version", action="version", version=f"densafe {__version__}",
+                   help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_bench(sub)
+    _add_toy(sub)
+    _add_run(sub)
+    _add_segway(sub)
+    _add_list(sub)
+    _add_export(sub)
+    _add_init(sub)
+    _add_verify(sub)
     for cmd in sub.choices.values():  # the exit codes under every `--help`
         cmd.epilog, cmd.formatter_class = EXIT_CODES_HELP, argparse.RawDescriptionHelpFormatter
     return p
