@@ -260,6 +260,8 @@ def check_sampling_before_start(problem: SafeControlProblem, grid: Grid, t_s: fl
 
 
 # ------------------------------------------------------------------ where u0 is optimal
+_REGION_CHUNK = 1 << 16  # nodes simulated at once by nominal_region
+
 def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bool_],
                    margin: Any, *, tail: float = 1e-3,
                    cost_tol: float = 1e-12) -> NDArray[np.bool_] | None:
@@ -305,20 +307,23 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     near = ndimage.maximum_filter(
         danger.astype(np.uint8), size=[2 * r + 1 for r in reach],
         mode=["wrap" if p else "constant" for p in grid.periodic], cval=0).astype(bool)
-    x = grid.points().reshape(grid.ndim, -1).copy()
+    def nodes(start: int, stop: int) -> Array:
+        idx = np.unravel_index(np.arange(start, stop), grid.shape)
+        return np.stack([grid.lo[k] + idx[k] * grid.spacing[k] for k in range(grid.ndim)])
 
     def closed(xs: Array) -> Array:
         u = np.clip(np.asarray(u0(xs), dtype=float).reshape(lo.shape[0], -1), lo, hi)
         return np.asarray(dyn(xs, u), dtype=float)
 
-    f0 = closed(x)
-    rate = float(np.max(np.abs(f0) / grid.spacing[:, None]))
+    chunks = [(i, min(i + _REGION_CHUNK, grid.size)) for i in range(0, grid.size,
+                                                                      _REGION_CHUNK)]
+    rate = max(float(np.max(np.abs(closed(nodes(*c))) / grid.spacing[:, None]))
+               for c in chunks)
     if not np.isfinite(rate):
         return None
     T = math.log(1.0 / tail) / problem.kappa
     dt = min(0.5 / rate if rate > 0 else T, T / 50)
     steps = int(math.ceil(T / dt))
-    alive = np.arange(x.shape[1])
     glo, ghi = grid.lo[:, None], grid.hi[:, None]
     bounded = ~np.asarray(grid.periodic, bool)
 
@@ -333,22 +338,24 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
         ok &= ~np.asarray(problem.danger(xs), dtype=bool)
         return np.asarray(ok)
 
-    keep = clean(x)
-    alive, x = alive[keep], x[:, keep]
-    for _ in range(steps):
-        if alive.size == 0:
-            break
-        k1 = closed(x)
-        k2 = closed(x + 0.5 * dt * k1)
-        k3 = closed(x + 0.5 * dt * k2)
-        k4 = closed(x + dt * k3)
-        x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        if grid.any_periodic:
-            x = grid.wrap(x)
-        keep = clean(x)
-        alive, x = alive[keep], x[:, keep]
     region = np.zeros(grid.size, bool)
-    region[alive] = True
+    for start, stop in chunks:  # the nodes in chunks: memory independent of the grid
+        x = nodes(start, stop)
+        keep = clean(x)
+        alive, x = np.arange(start, stop)[keep], x[:, keep]
+        for _ in range(steps):
+            if alive.size == 0:
+                break
+            k1 = closed(x)
+            k2 = closed(x + 0.5 * dt * k1)
+            k3 = closed(x + 0.5 * dt * k2)
+            k4 = closed(x + dt * k3)
+            x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            if grid.any_periodic:
+                x = grid.wrap(x)
+            keep = clean(x)
+            alive, x = alive[keep], x[:, keep]
+        region[alive] = True
     return region.reshape(grid.shape)
 
 

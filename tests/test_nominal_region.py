@@ -176,3 +176,14 @@ def test_the_adjoint_stays_the_exact_dual_of_the_primal_with_the_region():
     for h in res.history:
         assert h["mass_check"]
         assert h["primal_cost"] == pytest.approx(h["dual_cost"] + h["penalty_cost"], rel=1e-6)
+
+
+def test_the_region_does_not_depend_on_the_chunking(monkeypatch):
+    import densafe.engine as engine
+
+    prob, grid, _ = _robot()
+    danger = prob.danger_mask(grid)
+    whole = nominal_region(prob, grid, danger, [0.3, 0.3])
+    monkeypatch.setattr(engine, "_REGION_CHUNK", 97)
+    np.testing.assert_array_equal(nominal_region(prob, grid, danger, [0.3, 0.3]), whole)
+    assert 0 < whole.sum() < grid.size
