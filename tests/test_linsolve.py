@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-import densafe.hjb.linsolve as linsolve
+import densafe.hjb.stencil as stencil
 from densafe.grid import Grid
 from densafe.hjb.linsolve import (
     LinearSolverError,
@@ -121,13 +121,13 @@ def test_reports_non_convergence(pre: str) -> None:
 def _reflected(sysm: StencilSystem, flips: tuple[bool, ...]) -> tuple[StencilSystem, np.ndarray]:
     """The same matrix with its nodes in the reflected order: its natural order is the
     original's reflected order."""
-    perm, cols = linsolve._reflection_maps(sysm.shape, flips)
+    perm, cols = stencil._reflection_maps(sysm.shape, flips)
     return StencilSystem(sysm.S[perm][:, cols], sysm.shape), perm
 
 
 def _natural_fill_score(sysm: StencilSystem) -> float:
     n = sysm.nd
-    W = linsolve._fill_weights(sysm.S, sysm.offsets, 1)
+    W = stencil._fill_weights(sysm.S, sysm.offsets, 1)
     return float(W[:n, n + 1 :].sum())
 
 

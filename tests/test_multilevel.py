@@ -10,6 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import densafe.hjb.linsolve as linsolve
+import densafe.hjb.multigrid as multigrid
 from densafe.grid import Grid
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil
@@ -54,7 +55,7 @@ def aggregation_matrix(shape: tuple[int, ...], fac: np.ndarray) -> sp.csr_matrix
 @pytest.mark.parametrize("shape,periodic", CASES)
 def test_coarse_operator_is_the_galerkin_product(shape, periodic) -> None:
     sysm = rotating_system(shape, periodic, 1)
-    mg = sysm.multigrid(LinearSolverSettings(preconditioner="mg", mg_coarsest=1))
+    mg = linsolve.multigrid(sysm, LinearSolverSettings(preconditioner="mg", mg_coarsest=1))
     assert len(mg.levels) >= 2
     for lv in range(len(mg.levels) - 1):
         fine, coarse = mg.levels[lv], mg.levels[lv + 1]
@@ -68,7 +69,7 @@ def test_coarse_operator_is_the_galerkin_product(shape, periodic) -> None:
 def test_coarse_operators_are_m_matrices_with_kappa_row_sums(shape, periodic) -> None:
     kappa = 0.5
     sysm = rotating_system(shape, periodic, 2, kappa)
-    mg = sysm.multigrid(LinearSolverSettings(preconditioner="mg", mg_coarsest=1))
+    mg = linsolve.multigrid(sysm, LinearSolverSettings(preconditioner="mg", mg_coarsest=1))
     size = np.ones(sysm.size)
     for lv in range(1, len(mg.levels)):
         P = aggregation_matrix(mg.levels[lv - 1].shape, mg.facs[lv - 1])
@@ -204,8 +205,8 @@ def test_system_values_allocates_no_table_sized_temporaries() -> None:
 
 def test_multigrid_hierarchy_is_reused_and_counted() -> None:
     sysm = rotating_system((20, 18, 9), (False, False, False), 7)
-    a = sysm.multigrid(MG)
-    assert sysm.multigrid(MG) is a
+    a = linsolve.multigrid(sysm, MG)
+    assert linsolve.multigrid(sysm, MG) is a
     nb = sysm.nbytes()
     assert nb["multigrid"] == a.nbytes > 0
-    assert linsolve._Multigrid is type(a)
+    assert multigrid._Multigrid is type(a)

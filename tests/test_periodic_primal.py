@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
-import densafe.hjb.linsolve as linsolve
+import densafe.hjb.stencil as stencil
 from densafe.grid import Grid
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import (
@@ -246,7 +246,7 @@ def test_every_reflection_with_seams(shape, periodic, monkeypatch) -> None:
     b = np.random.default_rng(11).uniform(0.5, 1.0, grid.size)
     ref = spla.spsolve(M, b)
     for flips in itertools.product((False, True), repeat=len(shape)):
-        monkeypatch.setattr(linsolve, "_choose_reflection", lambda S, o, n, fl=flips: fl)
+        monkeypatch.setattr(stencil, "_choose_reflection", lambda S, o, n, fl=flips: fl)
         sysm = StencilSystem.from_drift(UpwindStencil(grid), f, 0.3)
         x, info = solve_linear(sysm, b, settings=LinearSolverSettings(rtol=1e-12))
         assert sysm._ilu["auto"].flips == flips

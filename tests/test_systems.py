@@ -159,3 +159,17 @@ def test_segway_name_only_in_its_own_files():
                                  "scenarios/acc.toml")]
     for p in generic:
         assert "segway" not in p.read_text().lower(), f"{p.relative_to(ROOT)} names the Segway"
+
+
+def test_hjb_modules_import_downwards():
+    """Inside the primal, each module imports only the layers below it (the linear
+    algebra: the stencil system, then multigrid on it, then the solvers using both)."""
+    layers = ["densafe.hjb.operator", "densafe.hjb.stencil", "densafe.hjb.multigrid",
+              "densafe.hjb.linsolve", "densafe.hjb.compact", "densafe.hjb.improve",
+              "densafe.hjb.solver"]
+    g = _graph()
+    for mod in layers:
+        assert mod in g, f"{mod} is missing"
+        hjb = {t for t in g[mod] if t.startswith("densafe.hjb.")}
+        above = set(layers[layers.index(mod) + 1:])
+        assert not (hjb & above), f"{mod} imports {hjb & above}, a layer above it"

@@ -10,13 +10,13 @@ one number per node and axis: the off-diagonal of axis ``k`` is ``min(H, 0)`` in
 backward slot and ``-max(H, 0)`` in the forward slot, and the diagonal is ``kappa`` plus
 the sum of their magnitudes (kept, as ``diag``, because it also holds the couplings across
 periodic seams). ILU(0) of such a (2n+1)-point stencil keeps A's off-diagonals and changes
-only the pivots (:func:`densafe.hjb.linsolve._ilu0_tables`), so its factors are ``H`` and
+only the pivots (:func:`densafe.hjb.stencil._ilu0_tables`), so its factors are ``H`` and
 the inverse pivots ``dinv`` again: the unit-triangular entries ``D~^{-1} L`` and
 ``D~^{-1} U`` are formed on the fly inside the sweeps.
 
 The tables are built directly in the reflected node order that ILU(0) uses (the
 reflection is chosen from the drift by the same fill estimate as
-:func:`densafe.hjb.linsolve._choose_reflection`; reflecting axis ``k`` negates column
+:func:`densafe.hjb.stencil._choose_reflection`; reflecting axis ``k`` negates column
 ``k``), so the solve never touches a slot table:
 
 =====================  ==========  ===========================================
@@ -33,7 +33,7 @@ That is ``8 n + 32`` B/node [64 in 4-D] against ``8 (2n+1) + 16 n + 16`` [152] f
 table and its factors. BiCGSTAB adds six vectors and the transformed right-hand side (56).
 Every other use (``S``, ``to_csr``, ``transpose``, Jacobi, multigrid, another ordering)
 builds the slot table on first use, equal entry by entry to
-:meth:`densafe.hjb.linsolve.StencilSystem.from_drift` (tested).
+:meth:`densafe.hjb.stencil.StencilSystem.from_drift` (tested).
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from densafe.errors import InvalidInput
-from densafe.hjb.linsolve import (
+from densafe.hjb.operator import UpwindStencil
+from densafe.hjb.stencil import (
     _FILL_SAMPLES,
     _FM,
     SplitILU,
@@ -52,7 +53,6 @@ from densafe.hjb.linsolve import (
     _reflection_maps,
     _reflection_score,
 )
-from densafe.hjb.operator import UpwindStencil
 
 __all__ = ["UpwindSystem"]
 
@@ -101,7 +101,7 @@ def _row_slots(f, inv_dx, shape, periodic, kappa, i, row):  # type: ignore[no-un
 
 @numba.njit(cache=True)
 def _fill_weights_drift(f, inv_dx, shape, periodic, kappa, offs, step):  # type: ignore[no-untyped-def]
-    """:func:`densafe.hjb.linsolve._fill_weights` of the in-range slot table, its rows
+    """:func:`densafe.hjb.stencil._fill_weights` of the in-range slot table, its rows
     computed from the drift on the fly (no table)."""
     n, N = f.shape
     K = 2 * n + 1
@@ -191,7 +191,7 @@ def _compact_tables(f, inv_dx, shape, periodic, kappa, flips, H, diag):  # type:
 @numba.njit(cache=True)
 def _compact_pivots(H, diag, st, dinv):  # type: ignore[no-untyped-def]
     """Inverse ILU(0) pivots: ``D~_i = a_ii - sum_{lower k} a_ik a_ki / D~_k``, as
-    :func:`densafe.hjb.linsolve._ilu0_tables` (same arithmetic)."""
+    :func:`densafe.hjb.stencil._ilu0_tables` (same arithmetic)."""
     N, nd = H.shape
     for i in range(N):
         acc = 0.0
@@ -271,7 +271,7 @@ def _c_eisenstat(H, diag, dinv, st, wr, wc, wv, v, t, y, out):  # type: ignore[n
     """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` in two sweeps (Eisenstat).
 
     With ``t = (I + Uh)^{-1} v`` the product is ``t + y``, ``y = (I + Lh)^{-1} (v + c t +
-    D~^{-1} W t)``, ``c = diag / D~ - 2`` (see :func:`densafe.hjb.linsolve._eisenstat`).
+    D~^{-1} W t)``, ``c = diag / D~ - 2`` (see :func:`densafe.hjb.stencil._eisenstat`).
     ``(wr, wc, wv)``: ``D~^{-1} W`` in COO form sorted by row (empty without seams). The
     carried chain along the last axis is one fused multiply-add per row. (Keeping ``y`` in
     ``out`` and adding ``t`` with a lag saves the ``y`` vector but costs 13% per call.)
@@ -367,7 +367,7 @@ def _c_slot_table(H, diag, perm, flips, S):  # type: ignore[no-untyped-def]
 class UpwindSystem(StencilSystem):
     """``kappa I - A_u`` of the upwind scheme in compact form (module docstring).
 
-    A :class:`~densafe.hjb.linsolve.StencilSystem`: :func:`~densafe.hjb.linsolve.
+    A :class:`~densafe.hjb.stencil.StencilSystem`: :func:`~densafe.hjb.linsolve.
     solve_linear` takes it, and with ILU(0) in its ``ordering`` (the default) solves it
     from the compact tables alone, in about a third of the memory. ``S`` and everything
     built on it are made on first use.
@@ -481,7 +481,7 @@ class UpwindSystem(StencilSystem):
 
 
 class _CompactILU:
-    """:class:`densafe.hjb.linsolve.SplitILU` of an :class:`UpwindSystem`."""
+    """:class:`densafe.hjb.stencil.SplitILU` of an :class:`UpwindSystem`."""
 
     def __init__(self, system: UpwindSystem) -> None:
         self.s = system
