@@ -163,8 +163,9 @@ def test_segway_name_only_in_its_own_files():
 
 def test_hjb_modules_import_downwards():
     """Inside the primal, each module imports only the layers below it (the linear
-    algebra: the stencil system, then multigrid on it, then the solvers using both)."""
-    layers = ["densafe.hjb.operator", "densafe.hjb.stencil", "densafe.hjb.multigrid",
+    algebra: the sweeps, the stencil system, multigrid on it, the solvers using both)."""
+    layers = ["densafe.hjb._sweeps", "densafe.hjb.operator", "densafe.hjb.stencil",
+              "densafe.hjb.multigrid",
               "densafe.hjb.linsolve", "densafe.hjb.compact", "densafe.hjb.improve",
               "densafe.hjb.solver"]
     g = _graph()

@@ -43,10 +43,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from densafe.errors import InvalidInput
+from densafe.hjb._sweeps import (
+    _c_lower,
+    _c_true_norm2,
+    _c_upper,
+    _c_upper_times,
+    _eisenstat,
+)
 from densafe.hjb.operator import UpwindStencil
 from densafe.hjb.stencil import (
     _FILL_SAMPLES,
-    _FM,
     SplitILU,
     StencilSystem,
     _reflect_vector,
@@ -207,129 +213,6 @@ def _compact_pivots(H, diag, st, dinv):  # type: ignore[no-untyped-def]
 
 
 # ---------------------------------------------------------------------- applying
-@numba.njit(cache=True, fastmath=_FM)
-def _c_lower(H, dinv, st, b, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Lh)^{-1} D~^{-1} b``, ``Lh = D~^{-1} min(H, 0)`` (forward sweep)."""
-    N, nd = H.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N):
-        s = b[i]
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= min(H[i, a], 0.0) * y[j]
-        di = dinv[i]
-        prev = di * s - (di * min(H[i, last], 0.0)) * prev  # one fma on the carried chain
-        y[i] = prev
-    return y
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _c_upper(H, dinv, st, z, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Uh)^{-1} z``, ``Uh = -D~^{-1} max(H, 0)`` (backward sweep; the rows more
-    than ``s_0`` from the end skip the bounds tests). Also Eisenstat's first sweep."""
-    N, nd = H.shape
-    last = nd - 1
-    lo = N - st[0] if N > st[0] else 0
-    prev = 0.0
-    for i in range(N - 1, lo - 1, -1):
-        s = 0.0
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s += max(H[i, a], 0.0) * y[j]
-        di = dinv[i]
-        prev = (z[i] + di * s) + (di * max(H[i, last], 0.0)) * prev
-        y[i] = prev
-    for i in range(lo - 1, -1, -1):
-        s = 0.0
-        for a in range(last):
-            s += max(H[i, a], 0.0) * y[i + st[a]]
-        di = dinv[i]
-        prev = (z[i] + di * s) + (di * max(H[i, last], 0.0)) * prev
-        y[i] = prev
-    return y
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _c_upper_times(H, dinv, st, x, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Uh) x``."""
-    N, nd = H.shape
-    for i in range(N):
-        s = 0.0
-        for a in range(nd):
-            j = i + st[a]
-            if j < N:
-                s += max(H[i, a], 0.0) * x[j]
-        out[i] = x[i] - dinv[i] * s
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _c_eisenstat(H, diag, dinv, st, wr, wc, wv, v, t, y, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` in two sweeps (Eisenstat).
-
-    With ``t = (I + Uh)^{-1} v`` the product is ``t + y``, ``y = (I + Lh)^{-1} (v + c t +
-    D~^{-1} W t)``, ``c = diag / D~ - 2`` (see :func:`densafe.hjb.stencil._eisenstat`).
-    ``(wr, wc, wv)``: ``D~^{-1} W`` in COO form sorted by row (empty without seams). The
-    carried chain along the last axis is one fused multiply-add per row. (Keeping ``y`` in
-    ``out`` and adding ``t`` with a lag saves the ``y`` vector but costs 13% per call.)
-    """
-    N, nd = H.shape
-    last = nd - 1
-    s0 = st[0]
-    _c_upper(H, dinv, st, v, t)
-    ne = wr.shape[0]
-    e = 0
-    m = s0 if s0 < N else N
-    prev = 0.0
-    for i in range(m):
-        di = dinv[i]
-        ti = t[i]
-        s = v[i] + (diag[i] * di - 2.0) * ti
-        while e < ne and wr[e] == i:
-            s += wv[e] * t[wc[e]]
-            e += 1
-        acc = 0.0
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                acc += min(H[i, a], 0.0) * y[j]
-        prev = (s - di * acc) - (di * min(H[i, last], 0.0)) * prev
-        y[i] = prev
-        out[i] = ti + prev
-    for i in range(m, N):
-        di = dinv[i]
-        ti = t[i]
-        s = v[i] + (diag[i] * di - 2.0) * ti
-        while e < ne and wr[e] == i:
-            s += wv[e] * t[wc[e]]
-            e += 1
-        acc = 0.0
-        for a in range(last):
-            acc += min(H[i, a], 0.0) * y[i - st[a]]
-        prev = (s - di * acc) - (di * min(H[i, last], 0.0)) * prev
-        y[i] = prev
-        out[i] = ti + prev
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _c_true_norm2(H, dinv, st, r):  # type: ignore[no-untyped-def]
-    """``||D~ (I + Lh) r||^2 = sum_i (r_i / dinv_i + sum_a min(H, 0) r_{i - s_a})^2``."""
-    N, nd = H.shape
-    acc = 0.0
-    for i in range(N):
-        s = r[i] / dinv[i]
-        for a in range(nd):
-            j = i - st[a]
-            if j >= 0:
-                s += min(H[i, a], 0.0) * r[j]
-        acc += s * s
-    return acc
-
-
 @numba.njit(cache=True)
 def _c_residual(H, diag, st, wr, wc, wv, x, b, out):  # type: ignore[no-untyped-def]
     """``out = b - A x`` (reflected order; ``(wr, wc, wv)`` the raw seam couplings)."""
@@ -507,8 +390,8 @@ class _CompactILU:
 
     def apply(self, v: Array, out: Array) -> Array:
         s = self.s
-        r: Array = _c_eisenstat(s.H, s.diag, s.dinv, s.strides, s._wr, s._wc, s._wv, v,
-                                s._t, s._y, out)
+        r: Array = _eisenstat(s.H, None, s.diag, s.dinv, s.strides, s._wr, s._wc,
+                              s._wv, v, s._t, s._y, out)
         return r
 
     def true_norm2(self, r: Array) -> float:

@@ -11,11 +11,11 @@ import numpy as np
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
+from densafe.hjb._sweeps import _ilu_solve
 from densafe.hjb.operator import seam_index
 from densafe.hjb.stencil import (
     _ILU0,
     StencilSystem,
-    _ilu_solve,
     _reflect_vector,
     _residual,
     _seam_add,

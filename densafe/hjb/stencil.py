@@ -23,6 +23,13 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from densafe.errors import InvalidInput
+from densafe.hjb._sweeps import (
+    _eisenstat,
+    _true_norm2,
+    _unit_lower,
+    _unit_upper,
+    _unit_upper_times,
+)
 from densafe.hjb.operator import UpwindStencil, seam_index
 
 __all__ = ["ORDERINGS", "PRECONDITIONERS", "Hierarchy", "SplitILU", "StencilSystem"]
@@ -32,7 +39,6 @@ Array = NDArray[np.float64]
 PRECONDITIONERS = ("ilu0", "jacobi", "mg")
 ORDERINGS = ("auto", "natural")
 _FILL_SAMPLES = 40000  # rows sampled by the reflection estimate
-_FM = {"contract"}  # fastmath: allow fused multiply-add only (no reassociation)
 
 
 class Hierarchy(Protocol):
@@ -112,186 +118,12 @@ def _ilu0_tables(S, perm, cols, offs, nd):  # type: ignore[no-untyped-def]
     return dinv, c, Lh, Uh
 
 
-@numba.njit(cache=True, fastmath=_FM)
-def _unit_lower(Lh, st, z, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Lh)^{-1} z``: forward sweep; the stride-1 term is the only carried chain."""
-    N, nd = Lh.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N):
-        s = z[i]
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * y[j]
-        prev = s - Lh[i, last] * prev  # Lh[i, last] == 0 at a line's start
-        y[i] = prev
-    return y
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _unit_upper(Uh, st, z, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Uh)^{-1} z``: backward sweep."""
-    N, nd = Uh.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N - 1, -1, -1):
-        s = z[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * y[j]
-        prev = s - Uh[i, last] * prev
-        y[i] = prev
-    return y
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _unit_upper_times(Uh, st, x, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Uh) x``: the transformed unknown of a warm start."""
-    N, nd = Uh.shape
-    for i in range(N):
-        s = x[i]
-        for a in range(nd):
-            j = i + st[a]
-            if j < N:
-                s += Uh[i, a] * x[j]
-        out[i] = s
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _eisenstat(Lh, Uh, st, c, v, t, y, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` in two sweeps (Eisenstat's trick).
-
-    With ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c)``, ``c = diag(A)/D~ - 2``, and
-    ``t = (I + Uh)^{-1} v`` the product is ``t + (I + Lh)^{-1} (v + c t)``. Returns
-    ``(out, rhat . out)`` with ``rhat`` passed as ``y[:0]``-free argument ``t`` is reused.
-    Interior rows skip the bounds tests; the stride-1 neighbour is kept in a register.
-    """
-    N, nd = Lh.shape
-    last = nd - 1
-    s0 = st[0]
-    lo = N - s0 if N > s0 else 0
-    prev = 0.0
-    for i in range(N - 1, lo - 1, -1):
-        s = v[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * t[j]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    for i in range(lo - 1, -1, -1):
-        s = v[i]
-        for a in range(last):
-            s -= Uh[i, a] * t[i + st[a]]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    m = s0 if s0 < N else N
-    prev = 0.0
-    for i in range(m):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * y[j]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    for i in range(m, N):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        for a in range(last):
-            s -= Lh[i, a] * y[i - st[a]]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _eisenstat_seam(Lh, Uh, st, c, wr, wc, wv, v, t, y, out):  # type: ignore[no-untyped-def]
-    """:func:`_eisenstat` for a matrix with seam couplings ``W`` (periodic axes).
-
-    ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c) + D~^{-1} W``, so with
-    ``t = (I + Uh)^{-1} v`` the product is ``t + (I + Lh)^{-1} (v + c t + D~^{-1} W t)``.
-    ``(wr, wc, wv)`` is ``D~^{-1} W`` in COO form, sorted by row: the forward sweep picks
-    up row ``i``'s seam terms when it reaches ``i`` (all of ``t`` is known by then).
-    """
-    N, nd = Lh.shape
-    last = nd - 1
-    s0 = st[0]
-    lo = N - s0 if N > s0 else 0
-    prev = 0.0
-    for i in range(N - 1, lo - 1, -1):
-        s = v[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * t[j]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    for i in range(lo - 1, -1, -1):
-        s = v[i]
-        for a in range(last):
-            s -= Uh[i, a] * t[i + st[a]]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    ne = wr.shape[0]
-    e = 0
-    m = s0 if s0 < N else N
-    prev = 0.0
-    for i in range(m):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        while e < ne and wr[e] == i:
-            s += wv[e] * t[wc[e]]
-            e += 1
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * y[j]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    for i in range(m, N):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        while e < ne and wr[e] == i:
-            s += wv[e] * t[wc[e]]
-            e += 1
-        for a in range(last):
-            s -= Lh[i, a] * y[i - st[a]]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    return out
-
-
 @numba.njit(cache=True)
 def _seam_add(rows, cols, vals, x, out, sign):  # type: ignore[no-untyped-def]
     """``out[rows] += sign * vals * x[cols]`` (the seam part of a product; rows may repeat)."""
     for e in range(rows.shape[0]):
         out[rows[e]] += sign * vals[e] * x[cols[e]]
     return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _true_norm2(Lh, st, dinv, r):  # type: ignore[no-untyped-def]
-    """``||D~ (I + Lh) r||^2``: the true residual of the split system's residual ``r``."""
-    N, nd = Lh.shape
-    acc = 0.0
-    for i in range(N):
-        s = r[i]
-        for a in range(nd):
-            j = i - st[a]
-            if j >= 0:
-                s += Lh[i, a] * r[j]
-        s /= dinv[i]
-        acc += s * s
-    return acc
 
 
 @numba.njit(cache=True)
@@ -322,32 +154,6 @@ def _dot(a, b):  # type: ignore[no-untyped-def]
     for i in range(a.shape[0]):
         s += a[i] * b[i]
     return s
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _ilu_solve(Lh, Uh, st, dinv, r, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Uh)^{-1} (I + Lh)^{-1} D~^{-1} r``: one ILU(0) solve (in place allowed)."""
-    N, nd = Lh.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N):
-        s = r[i] * dinv[i]
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * out[j]
-        prev = s - Lh[i, last] * prev
-        out[i] = prev
-    prev = 0.0
-    for i in range(N - 1, -1, -1):
-        s = out[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * out[j]
-        prev = s - Uh[i, last] * prev
-        out[i] = prev
-    return out
 
 
 # --------------------------------------------------------------------- the system
@@ -497,11 +303,8 @@ class _TableILU:
 
     def apply(self, v: Array, out: Array) -> Array:
         f = self.ilu
-        if f.seam_rows.size:
-            r: Array = _eisenstat_seam(f.Lh, f.Uh, f.strides, f.c, f.seam_rows, f.seam_cols,
-                                       f.seam_vals, v, self._t, self._y, out)
-        else:
-            r = _eisenstat(f.Lh, f.Uh, f.strides, f.c, v, self._t, self._y, out)
+        r: Array = _eisenstat(f.Lh, f.Uh, f.c, f.dinv, f.strides, f.seam_rows,
+                              f.seam_cols, f.seam_vals, v, self._t, self._y, out)
         return r
 
     def true_norm2(self, r: Array) -> float:
