@@ -657,30 +657,75 @@ def _bicgstab(
     hist = [float(np.sqrt(rr)) / bnorm]
     if not np.isfinite(hist[0]):
         raise LinearSolverError(name, its_before, hist[0], "non-finite initial residual")
-    limit = divtol * max(1.0, hist[0])
-    ratio = 1.0
-    if true_norm is not None:
-        tn = true_norm(r)
-        ratio = tn / max(hist[-1], 1e-300)
-
-    def check(res: float, it: int) -> None:
-        if not res <= limit:  # also catches nan
-            why = "non-finite residual" if not np.isfinite(res) else (
-                f"diverged: residual above divtol = {divtol:g} times its start")
-            raise LinearSolverError(name, its_before + it, res, why)
-
-    def done(vec: Array, cheap: float) -> bool:
-        nonlocal ratio
-        if true_norm is None:
-            return cheap <= rtol
-        if ratio * cheap > 2.0 * rtol:
-            return False
-        tn = true_norm(vec)
-        ratio = tn / max(cheap, 1e-300)
-        return tn <= rtol
-
-    if done(r, hist[-1]) or maxiter <= 0:
+    stop = _Stopping(rtol, true_norm, divtol * max(1.0, hist[0]), divtol, name, its_before)
+    stop.start(r, hist[-1])
+    if stop.done(r, hist[-1]) or maxiter <= 0:
         return x, 0, hist
+    its = _iterate(op, b, x, r, v, rr, bnorm, maxiter, hist, stop)
+    return x, its, hist
+
+
+class _Stopping:
+    """The stopping and divergence tests of one :func:`_bicgstab` run.
+
+    ``done`` tests the cheap (recurrence) relative residual against ``rtol``, or, with a
+    ``true_norm``, the true one, evaluated only where the ratio of the two norms last seen
+    predicts convergence. ``check`` raises :class:`LinearSolverError` on a non-finite
+    residual or one above ``limit``.
+    """
+
+    def __init__(self, rtol: float, true_norm: Callable[[Array], float] | None,
+                 limit: float, divtol: float, name: str, its_before: int) -> None:
+        self.rtol = rtol
+        self.true_norm = true_norm
+        self.limit = limit
+        self.divtol = divtol
+        self.name = name
+        self.its_before = its_before
+        self.ratio = 1.0
+
+    def start(self, r: Array, cheap: float) -> None:
+        """The first ratio of the true to the cheap norm, at the initial residual."""
+        if self.true_norm is not None:
+            tn = self.true_norm(r)
+            self.ratio = tn / max(cheap, 1e-300)
+
+    def check(self, res: float, it: int) -> None:
+        if not res <= self.limit:  # also catches nan
+            why = "non-finite residual" if not np.isfinite(res) else (
+                f"diverged: residual above divtol = {self.divtol:g} times its start")
+            raise LinearSolverError(self.name, self.its_before + it, res, why)
+
+    def done(self, vec: Array, cheap: float) -> bool:
+        if self.true_norm is None:
+            return cheap <= self.rtol
+        if self.ratio * cheap > 2.0 * self.rtol:
+            return False
+        tn = self.true_norm(vec)
+        self.ratio = tn / max(cheap, 1e-300)
+        return tn <= self.rtol
+
+    def overflow(self, it: int, res: float) -> LinearSolverError:
+        return LinearSolverError(self.name, self.its_before + it, res,
+                                 "non-finite inner product (overflow)")
+
+
+def _iterate(
+    op: Callable[[Array, Array], Array],
+    b: Array,
+    x: Array,
+    r: Array,
+    v: Array,
+    rr: float,
+    bnorm: float,
+    maxiter: int,
+    hist: list[float],
+    stop: _Stopping,
+) -> int:
+    """The BiCGSTAB iterations of :func:`_bicgstab` from the residual ``r = b - op(x)``
+    (``rr = r . r``, ``v`` zero): updates ``x`` in place, appends to ``hist``, returns the
+    iteration count. A breakdown (``rho = 0``, or ``omega = 0``: ``t`` orthogonal to
+    ``s``) restarts from the current iterate."""
     rhat = r.copy()
     rho_new = rr
     rho = alpha = omega = 1.0
@@ -695,7 +740,7 @@ def _bicgstab(
             np.subtract(b, op(x, v), out=r)
             rhat[:] = r
             rho_new = _dot(rhat, r)
-            check(float(np.sqrt(rho_new)) / bnorm, its)
+            stop.check(float(np.sqrt(rho_new)) / bnorm, its)
             p[:] = 0.0
             v[:] = 0.0
             rho = alpha = omega = 1.0
@@ -707,30 +752,28 @@ def _bicgstab(
         op(p, v)
         rv = _dot(rhat, v)
         if not np.isfinite(rv):
-            raise LinearSolverError(name, its_before + its, hist[-1],
-                                    "non-finite inner product (overflow)")
+            raise stop.overflow(its, hist[-1])
         if rv == 0.0:
             rho_new = 0.0
             continue
         alpha = rho / rv
         ss = _s_update(s, r, alpha, v)
         snorm = float(np.sqrt(ss)) / bnorm
-        check(snorm, its)
-        if done(s, snorm):
+        stop.check(snorm, its)
+        if stop.done(s, snorm):
             _axpy(x, alpha, p)
             hist.append(snorm)
             break
         op(s, tv)
         tt, ts = _dot2(tv, s)
         if not (np.isfinite(tt) and np.isfinite(ts)):
-            raise LinearSolverError(name, its_before + its, snorm,
-                                    "non-finite inner product (overflow)")
+            raise stop.overflow(its, snorm)
         omega = ts / tt if tt > 0 else 0.0
         rr, rho_new = _xr_update(x, r, rhat, alpha, p, omega, s, tv)
         hist.append(float(np.sqrt(rr)) / bnorm)
-        check(hist[-1], its)
-        if done(r, hist[-1]):
+        stop.check(hist[-1], its)
+        if stop.done(r, hist[-1]):
             break
         if omega == 0.0:  # breakdown (t orthogonal to s): restart, as for rho = 0
             rho_new = 0.0
-    return x, its, hist
+    return its
