@@ -14,10 +14,12 @@ On that layout:
   on axis k ``-max(f_k, 0)/dx_k``, backward ``-max(-f_k, 0)/dx_k``, diagonal ``kappa`` plus
   their magnitudes; a neighbour past a bounded edge contributes nothing) and solved by a
   PETSc KSP (:class:`KSPSettings`: BiCGSTAB with block-Jacobi/ILU(0) by default);
-- policy improvement runs on each rank's nodes with the one-sided differences of ``V``
-  taken from the ``DMDA``'s ghosted local vector, with the serial improvement functions
-  of :mod:`densafe.hjb.improve` (:func:`solve_hjb_petsc`, the stopping test of
-  :func:`densafe.solve_hjb`);
+- policy improvement is the serial one (:func:`densafe.solve_hjb`: the fused exact step
+  :func:`~densafe.hjb.improve.improve_compact`, or the lattice search and refinement on
+  :func:`~densafe.hjb.improve.hamiltonian_from_value`), run on each rank's ghosted box
+  (the ``DMDA``'s local vector of ``V``): every owned node sees its neighbours there, so
+  its input is the serial one bit for bit; the ghost nodes' inputs are dropped
+  (:func:`solve_hjb_petsc`, the stopping test of :func:`densafe.solve_hjb`);
 - the discrete adjoint ``(kappa I - A_u)^T rho = phi_+`` is solved on the transposed
   matrix (:func:`density_adjoint_petsc`);
 - KDE splits the trajectories over the ranks: every rank draws the same initial states
@@ -54,11 +56,14 @@ from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid
 from densafe.hjb.improve import (
     AffineQuadraticModel,
-    improve_by_search,
-    improve_model,
+    CompactModel,
+    GridWalk,
+    _refine,
+    _search,
+    hamiltonian_from_value,
+    improve_compact,
     input_lattice,
     probe_affine_quadratic,
-    refine_search,
 )
 from densafe.hjb.solver import HJBSettings, HJBSolution
 from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem, as_input_box
@@ -309,6 +314,42 @@ class GridLayout:
         self.da.globalToLocal(self._gvec, self._lvec)
         return np.array(self._lvec.getArray(readonly=True)).reshape(self.ghost_shape)
 
+    @cached_property
+    def ghost_walk(self) -> GridWalk:
+        """The ghosted box as a :class:`~densafe.hjb.improve.GridWalk` for the fused
+        improvement kernels: split axes bounded (the DMDA's ghosts hold the neighbours,
+        periodic wraps included; past a bounded edge there is none), riding axes as the
+        grid's."""
+        _, dx, _, _, _ = self.grid.kernel_constants()
+        shape = np.asarray(self.ghost_shape, dtype=np.int64)
+        strides = np.ones(shape.size, dtype=np.int64)
+        for k in range(shape.size - 2, -1, -1):
+            strides[k] = strides[k + 1] * shape[k + 1]
+        periodic = np.array([k >= self.d and self.grid.periodic[k]
+                             for k in range(self.grid.ndim)], dtype=np.bool_)
+        return GridWalk(shape, strides, periodic, np.ascontiguousarray(dx, dtype=float))
+
+    def ghost_points(self) -> Array:
+        """Coordinates of the ghosted box's nodes, shape ``(n, *ghost_shape)`` (a ghost
+        across a periodic seam has the coordinates of the node it copies)."""
+        axes = []
+        for k in range(self.grid.ndim):
+            first = self.owned[k].start - self.in_ghost[k].start
+            idx = (first + np.arange(self.ghost_shape[k])) % self.grid.shape[k]
+            axes.append(self.grid.axes[k][idx])
+        return np.stack(np.meshgrid(*axes, indexing="ij"))
+
+    def to_ghost_box(self, block: Array, lead: int = 0) -> Array:
+        """An owned block ``(*lead_shape, *shape)`` extended to the ghosted box by
+        repeating its edge values: for inputs at ghost nodes whose results are dropped."""
+        width = [(0, 0)] * lead + [(g.start, gs - g.stop) for g, gs in
+                                   zip(self.in_ghost, self.ghost_shape, strict=True)]
+        return np.pad(np.asarray(block, dtype=float), width, mode="edge")
+
+    def owned_of_ghost(self, ghost: Array, lead: int = 0) -> Array:
+        """The owned block of a field on the ghosted box (contiguous)."""
+        return np.ascontiguousarray(ghost[(slice(None),) * lead + self.in_ghost])
+
     def _padded(self, ghost: Array, fill: float) -> Array:
         """Pad the ghosted box by one layer: ``fill`` past a bounded edge (and on split
         axes, where the DMDA's ghosts already carry periodic wraps), wrap on riding
@@ -472,41 +513,71 @@ class _KSP:
 
 # ----------------------------------------------------------------- policy iteration
 class _Improver:
+    """One improvement strategy on a rank's ghosted box, chosen once per solve:
+    ``improve(V_ghost, current_ghost) -> u_ghost``, as the serial ones of
+    :func:`densafe.solve_hjb`."""
+
     name: str = ""
     detail: str = ""
     resolution: float = 0.0
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
+    def improve(self, V: Array, current: Array | None) -> Array:
         raise NotImplementedError
 
 
 class _Exact(_Improver):
-    def __init__(self, model: AffineQuadraticModel, lo: Array, hi: Array, name: str,
-                 detail: str) -> None:
-        self.model, self.lo, self.hi, self.name, self.detail = model, lo, hi, name, detail
+    """The exact affine-quadratic step fused with the differences of V (compact model)."""
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
-        return improve_model(self.model, Dp, Dm, self.lo, self.hi, current)
+    def __init__(self, lay: GridLayout, model: AffineQuadraticModel, lo: Array, hi: Array,
+                 name: str, detail: str) -> None:
+        self.walk = lay.ghost_walk
+        if model.shape == lay.ghost_shape:
+            self.model = CompactModel.of(model)
+        else:  # a model of the owned nodes (probed): its edge values at the ghosts
+            n, m, N = model.G.shape
+            gs = lay.ghost_shape
+            Gn = int(np.prod(gs, dtype=np.int64))
+
+            def ext(f: Array, c: int) -> Array:
+                return lay.to_ghost_box(f.reshape((c,) + lay.shape), 1).reshape(c, Gn)
+
+            self.model = CompactModel.of_fields(model.origin, ext(model.a, n),
+                                                ext(model.G.reshape(n * m, N), n * m),
+                                                ext(model.g, m),
+                                                ext(model.R.reshape(m * m, N), m * m), gs)
+        self.lo, self.hi, self.name, self.detail = lo, hi, name, detail
+
+    def improve(self, V: Array, current: Array | None) -> Array:
+        return improve_compact(self.model, V, self.walk, self.lo, self.hi, current)
 
 
 class _Search(_Improver):
-    def __init__(self, x: Array, dynamics: Any, cost: Any, lo: Array, hi: Array,
+    """Lattice search, then golden-section refinement, on ``H`` from V (compiled loop)."""
+
+    def __init__(self, lay: GridLayout, dynamics: Any, cost: Any, lo: Array, hi: Array,
                  n_candidates: int, refine_tol: float | None, detail: str) -> None:
-        self.x, self.dynamics, self.cost, self.lo, self.hi = x, dynamics, cost, lo, hi
+        self.x = lay.ghost_points()
+        self.walk = lay.ghost_walk
+        self.dynamics, self.cost, self.lo, self.hi = dynamics, cost, lo, hi
         self.candidates = input_lattice(lo, hi, n_candidates)
         span = hi - lo
         self.step = span / (n_candidates - 1)
         self.tol = None if refine_tol is None else refine_tol * span
         self.name = "lattice" if refine_tol is None else "search"
         self.resolution = 0.0 if refine_tol is None else 2.0 * refine_tol
-        self.detail = detail
+        lat = f"lattice of {n_candidates} inputs per axis"
+        self.detail = detail + (
+            f"; {lat}" if refine_tol is None
+            else f"; {lat}, golden-section refinement to {refine_tol:.2g} of the input range"
+        )
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
-        u = improve_by_search(self.x, self.dynamics, self.cost, Dp, Dm, self.candidates, current)
+    def improve(self, V: Array, current: Array | None) -> Array:
+        H = hamiltonian_from_value(self.x, self.dynamics, self.cost, V, self.walk)
+        u = _search(H, self.x.shape[1:], self.candidates, current)
         if self.tol is None:
             return u
-        return refine_search(self.x, self.dynamics, self.cost, Dp, Dm, u, self.lo, self.hi,
-                             self.step, self.tol, sweeps=1 if self.lo.size == 1 else 2)
+        return _refine(H, u, self.lo, self.hi, self.step, self.tol,
+                       1 if self.lo.size == 1 else 2)
 
 
 def _choose_improver(lay: GridLayout, x: Array, dynamics: Any, cost: Any, lo: Array,
@@ -518,14 +589,14 @@ def _choose_improver(lay: GridLayout, x: Array, dynamics: Any, cost: Any, lo: Ar
     why = "improvement='search' requested"
     if st.improvement != "search":
         if typed:
-            model = AffineQuadraticModel.from_typed(x, dynamics, cost, lo, hi)
-            return _Exact(model, lo, hi, "typed-exact", "ControlAffine dynamics and a "
+            model = AffineQuadraticModel.from_typed(lay.ghost_points(), dynamics, cost, lo, hi)
+            return _Exact(lay, model, lo, hi, "typed-exact", "ControlAffine dynamics and a "
                           "QuadraticCost")
         probe = probe_affine_quadratic(x, dynamics, cost, lo, hi, rtol=st.probe_rtol,
                                        samples=st.probe_samples)
         if lay.all(probe.model is not None):
             assert probe.model is not None
-            return _Exact(probe.model, lo, hi, "probed-exact", "probed: " + probe.message)
+            return _Exact(lay, probe.model, lo, hi, "probed-exact", "probed: " + probe.message)
         msg = probe.message if probe.model is None else "failed on another rank"
         if st.improvement == "exact":
             raise InvalidInput(
@@ -536,7 +607,8 @@ def _choose_improver(lay: GridLayout, x: Array, dynamics: Any, cost: Any, lo: Ar
     tol = st.refine_tol
     if tol is None:
         tol = 0.01 * float(np.min(grid.spacing / (grid.hi - grid.lo)))
-    return _Search(x, dynamics, cost, lo, hi, st.n_candidates, tol if st.refine else None, why)
+    return _Search(lay, dynamics, cost, lo, hi, st.n_candidates, tol if st.refine else None,
+                   why)
 
 
 def _fields(x: Array, dynamics: Any, cost: Any, u: Array) -> tuple[Array, Array]:
@@ -636,8 +708,10 @@ class PolicyIteration:
         return self._ksp
 
     def improve(self, V: Array, current: Array | None) -> Array:
-        Dp, Dm = self.layout.differences(V)
-        return self.improver.improve(Dp, Dm, current)
+        """The improved policy on the owned nodes: the serial step on the ghosted box."""
+        lay = self.layout
+        cur = None if current is None else lay.to_ghost_box(current, 1)
+        return lay.owned_of_ghost(self.improver.improve(lay.ghosted(V), cur), 1)
 
     def evaluate(self, drift: Array, rhs: Array, V0: Array | None,
                  rtol: float) -> tuple[Array, _SolveInfo, float, float]:

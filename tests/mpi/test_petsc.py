@@ -99,6 +99,59 @@ def test_solve_hjb_matches_serial(name):
     assert par.linear_residual <= 1e-9
 
 
+@pytest.mark.parametrize("name", PROBLEMS)
+@pytest.mark.parametrize("improvement", ["auto", "search"])
+def test_improvement_step_is_the_serial_one_bit_for_bit(name, improvement):
+    # the same V: each rank's improved inputs are the serial step's, exactly (the serial
+    # kernels, on the ghosted box); unicycle is plain callables (probed-exact on "auto")
+    from densafe.hjb.improve import (
+        AffineQuadraticModel,
+        CompactModel,
+        GridWalk,
+        _refine,
+        _search,
+        hamiltonian_from_value,
+        improve_compact,
+        input_lattice,
+        probe_affine_quadratic,
+    )
+
+    prob, grid = PROBLEMS[name]()
+    st = HJBSettings(improvement=improvement)
+    V = np.random.default_rng(3).normal(size=grid.shape) * 5.0
+    lay = bk.GridLayout(grid)
+    pi = bk.PolicyIteration(lay, dynamics=prob.dynamics, cost=prob.cost, kappa=prob.kappa,
+                            u_lo=prob.u_lo, u_hi=prob.u_hi, settings=st)
+    lo, hi = np.asarray(prob.u_lo, float), np.asarray(prob.u_hi, float)
+    x, walk = grid.points(), GridWalk.of(grid)
+    if pi.improver.name == "typed-exact":
+        model = AffineQuadraticModel.from_typed(x, prob.dynamics, prob.cost, lo, hi)
+        ref = improve_compact(CompactModel.of(model), V, walk, lo, hi)
+    elif pi.improver.name == "probed-exact":
+        model = probe_affine_quadratic(x, prob.dynamics, prob.cost, lo, hi, rtol=st.probe_rtol,
+                                       samples=st.probe_samples).model
+        ref = improve_compact(CompactModel.of(model), V, walk, lo, hi)
+    else:
+        H = hamiltonian_from_value(x, prob.dynamics, prob.cost, V, walk)
+        tol = 0.01 * float(np.min(grid.spacing / (grid.hi - grid.lo)))
+        u = _search(H, grid.shape, input_lattice(lo, hi, st.n_candidates), None)
+        ref = _refine(H, u, lo, hi, (hi - lo) / (st.n_candidates - 1), tol * (hi - lo),
+                      1 if lo.size == 1 else 2)
+    np.testing.assert_array_equal(pi.improve(lay.local(V), None), lay.local(ref, 1))
+    # with the present policy as a candidate (m > 1 and the search use it)
+    bshape = (-1,) + (1,) * grid.ndim
+    cur = np.clip(np.random.default_rng(4).normal(size=ref.shape), lo.reshape(bshape),
+                  hi.reshape(bshape))
+    if pi.improver.name.endswith("exact"):
+        ref = improve_compact(CompactModel.of(model), V, walk, lo, hi, cur)
+    else:
+        u = _search(H, grid.shape, input_lattice(lo, hi, st.n_candidates), cur)
+        ref = _refine(H, u, lo, hi, (hi - lo) / (st.n_candidates - 1), tol * (hi - lo),
+                      1 if lo.size == 1 else 2)
+    np.testing.assert_array_equal(pi.improve(lay.local(V), lay.local(cur, 1)),
+                                  lay.local(ref, 1))
+
+
 def test_solve_hjb_gathers_to_root_only_when_asked():
     prob, grid = planar()
     par = bk.solve_hjb_petsc(grid, **_hjb_args(prob, grid), root=0)
