@@ -1001,20 +1001,57 @@ def density_kde_petsc(
     """
     from mpi4py import MPI
 
-    from densafe.density.kde import check_bandwidth, default_bandwidth
+    from densafe.density.kde import check_bandwidth
     from densafe.density.result import DensityResult, MassCheck
-    from densafe.density.rollout import closed_loop, horizon_steps, rollout
-    from densafe.density.stationary import (
-        KDE_MASS_RTOL,
-        PILOT_TRAJECTORIES,
-        density_kde,
-        kde_sample_weights,
-    )
-    from densafe.supply import as_generator
+    from densafe.density.stationary import KDE_MASS_RTOL
 
     lay = layout
     t0 = time.perf_counter()
     opts = dict(options)
+    X0, M, t_s, masses = _kde_samples(grid, supply, kappa, opts)
+    N = int(X0.shape[1])
+    h = opts.pop("bandwidth", None)
+    if h is None:
+        h = _serial_bandwidth(grid, dynamics, policy, X0, M, t_s, masses, opts)
+    h = check_bandwidth(h, grid.ndim, grid)
+    share = _kde_share(lay, grid, dynamics, policy, supply, kappa, X0, M, h, opts)
+    total = np.empty_like(share.rho)
+    lay.comm.Allreduce(share.rho, total, op=MPI.SUM)
+    outflow = lay.sum(share.outflow)
+    cost = lay.sum(share.cost)
+    n_danger = int(lay.comm.allreduce(share.n_danger, op=MPI.SUM))
+    offenders = sorted(o for part in lay.comm.allgather(share.offenders) for o in part)[:10]
+    deposited = float(masses.sum() * N)
+    measured = float(total.sum() * grid.cell_volume)
+    check = MassCheck.compare(
+        "kde", deposited - outflow, measured, outflow, KDE_MASS_RTOL, scale=deposited,
+        detail=f"{100 * outflow / deposited:.3g}% of the sampled mass left the grid",
+    )
+    danger = opts.get("danger")
+    info: dict[str, Any] = {"bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N,
+                            "outflow": outflow, "outflow_fraction": outflow / deposited,
+                            "ranks": lay.nranks, "outside": _merge_outside(lay, share.outside)}
+    if opts.get("running_cost") is not None:
+        info["cost"] = cost
+    if danger is not None:
+        info["danger_trajectories"] = offenders
+        info["danger_starts"] = [X0[:, i].tolist() for i, _ in offenders]
+    return DensityResult(
+        density=total, method="kde", total_mass=measured, expected_mass=supply.total / kappa,
+        captured_fraction=float(kappa * deposited / supply.total), n_samples=N * (M + 1),
+        timings={"total": time.perf_counter() - t0}, info=info, mass_check=check,
+        n_danger_trajectories=n_danger if danger is not None else None,
+    )
+
+
+def _kde_samples(grid: Grid, supply: Any, kappa: float,
+                 opts: dict[str, Any]) -> tuple[Array, int, float, Array]:
+    """The initial states (every rank the same), the horizon, ``t_s`` and the sample
+    masses of :func:`density_kde_petsc`; pops its own keys from ``opts``."""
+    from densafe.density.rollout import horizon_steps
+    from densafe.density.stationary import kde_sample_weights
+    from densafe.supply import as_generator
+
     rng = opts.pop("rng", None)
     x0 = opts.pop("x0", None)
     n_traj = opts.pop("n_trajectories", 10_000)
@@ -1034,47 +1071,67 @@ def density_kde_petsc(
             raise InvalidInput(f"`x0` must have shape ({grid.ndim}, N), got {X0.shape}")
     N = int(X0.shape[1])
     M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
-    masses = kde_sample_weights(kappa, t_s, M, supply.total, N)
-    h = opts.pop("bandwidth", None)
-    if h is None:
-        # the serial bandwidth: from the samples of the serial first chunk
-        chunk = max(1, min(N, int(opts.get("max_chunk_bytes", 2e8) // (8 * grid.ndim
-                                                                     * (M + 1)))))
-        first = min(chunk, PILOT_TRAJECTORIES)
-        step = opts.get("step")
-        f = None if step is not None else closed_loop(dynamics, policy)
-        ro = rollout(f, X0[:, :first], t_s=t_s, n_steps=M, substeps=opts.get("substeps", 1),
-                     method=opts.get("method", "rk4"), step=step,
-                     wrap=grid.wrap if grid.any_periodic else None)
-        samples = np.ascontiguousarray(ro.states.transpose(1, 2, 0).reshape(grid.ndim, -1))
-        h = default_bandwidth(grid, samples, np.tile(masses, first))
-    h = check_bandwidth(h, grid.ndim, grid)
+    return X0, M, t_s, kde_sample_weights(kappa, t_s, M, supply.total, N)
+
+
+def _serial_bandwidth(grid: Grid, dynamics: Any, policy: Any, X0: Array, M: int, t_s: float,
+                      masses: Array, opts: Mapping[str, Any]) -> Any:
+    """The serial default bandwidth: from the samples of the serial first chunk."""
+    from densafe.density.kde import default_bandwidth
+    from densafe.density.rollout import closed_loop, rollout
+    from densafe.density.stationary import PILOT_TRAJECTORIES
+
+    N = int(X0.shape[1])
+    chunk = max(1, min(N, int(opts.get("max_chunk_bytes", 2e8) // (8 * grid.ndim * (M + 1)))))
+    first = min(chunk, PILOT_TRAJECTORIES)
+    step = opts.get("step")
+    f = None if step is not None else closed_loop(dynamics, policy)
+    ro = rollout(f, X0[:, :first], t_s=t_s, n_steps=M, substeps=opts.get("substeps", 1),
+                 method=opts.get("method", "rk4"), step=step,
+                 wrap=grid.wrap if grid.any_periodic else None)
+    samples = np.ascontiguousarray(ro.states.transpose(1, 2, 0).reshape(grid.ndim, -1))
+    return default_bandwidth(grid, samples, np.tile(masses, first))
+
+
+@dataclass
+class _KDEShare:
+    """One rank's part of the KDE, its masses scaled to the global ``1 / N``."""
+
+    rho: Array
+    outflow: float = 0.0
+    cost: float = 0.0
+    n_danger: int = 0
+    offenders: list[tuple[int, float]] = dataclasses.field(default_factory=list)
+    outside: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+
+def _kde_share(lay: GridLayout, grid: Grid, dynamics: Any, policy: Any, supply: Any,
+               kappa: float, X0: Array, M: int, h: Any, opts: dict[str, Any]) -> _KDEShare:
+    """The serial KDE of this rank's contiguous share of the trajectories."""
+    from densafe.density.stationary import density_kde
+
+    N = int(X0.shape[1])
     bounds = np.linspace(0, N, lay.nranks + 1).round().astype(int)
     a, b = int(bounds[lay.rank]), int(bounds[lay.rank + 1])
-    rho = np.zeros(grid.shape)
-    outflow = 0.0
-    n_danger = 0
-    cost = 0.0
-    offenders: list[tuple[int, float]] = []
-    outside: list[dict[str, Any]] = []
-    if b > a:
-        res = density_kde(grid, dynamics, policy, supply, kappa, x0=X0[:, a:b], bandwidth=h,
-                          n_steps=M, **opts)
-        share = (b - a) / N  # local masses are t_s Phi_+ / (b - a): rescale to 1 / N
-        rho = res.density * share
-        outflow = float(res.info["outflow"]) * share
-        cost = float(res.info.get("cost", 0.0)) * share
-        outside = [o | {"mass": o["mass"] * share} for o in res.info.get("outside", [])]
-        if res.n_danger_trajectories is not None:
-            n_danger = int(res.n_danger_trajectories)
-            offenders = [(int(i) + a, float(t)) for i, t in
+    out = _KDEShare(np.zeros(grid.shape))
+    if b <= a:
+        return out
+    res = density_kde(grid, dynamics, policy, supply, kappa, x0=X0[:, a:b], bandwidth=h,
+                      n_steps=M, **opts)
+    share = (b - a) / N  # local masses are t_s Phi_+ / (b - a): rescale to 1 / N
+    out.rho = res.density * share
+    out.outflow = float(res.info["outflow"]) * share
+    out.cost = float(res.info.get("cost", 0.0)) * share
+    out.outside = [o | {"mass": o["mass"] * share} for o in res.info.get("outside", [])]
+    if res.n_danger_trajectories is not None:
+        out.n_danger = int(res.n_danger_trajectories)
+        out.offenders = [(int(i) + a, float(t)) for i, t in
                          res.info.get("danger_trajectories", [])]
-    total = np.empty_like(rho)
-    lay.comm.Allreduce(rho, total, op=MPI.SUM)
-    outflow = lay.sum(outflow)
-    cost = lay.sum(cost)
-    n_danger = int(lay.comm.allreduce(n_danger, op=MPI.SUM))
-    offenders = sorted(o for part in lay.comm.allgather(offenders) for o in part)[:10]
+    return out
+
+
+def _merge_outside(lay: GridLayout, outside: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The ranks' records of mass that left the grid, merged per (axis, side)."""
     merged: dict[tuple[int, str], dict[str, Any]] = {}
     for part in lay.comm.allgather(outside):
         for o in part:
@@ -1085,28 +1142,7 @@ def density_kde_petsc(
                 far = min if o["side"] == "lo" else max
                 merged[key]["mass"] += o["mass"]
                 merged[key]["farthest"] = far(merged[key]["farthest"], o["farthest"])
-    deposited = float(masses.sum() * N)
-    measured = float(total.sum() * grid.cell_volume)
-    check = MassCheck.compare(
-        "kde", deposited - outflow, measured, outflow, KDE_MASS_RTOL, scale=deposited,
-        detail=f"{100 * outflow / deposited:.3g}% of the sampled mass left the grid",
-    )
-    danger = opts.get("danger")
-    info: dict[str, Any] = {"bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N,
-                            "outflow": outflow, "outflow_fraction": outflow / deposited,
-                            "ranks": lay.nranks, "outside": sorted(merged.values(), key=lambda
-                                                                   o: (o["axis"], o["side"]))}
-    if opts.get("running_cost") is not None:
-        info["cost"] = cost
-    if danger is not None:
-        info["danger_trajectories"] = offenders
-        info["danger_starts"] = [X0[:, i].tolist() for i, _ in offenders]
-    return DensityResult(
-        density=total, method="kde", total_mass=measured, expected_mass=supply.total / kappa,
-        captured_fraction=float(kappa * deposited / supply.total), n_samples=N * (M + 1),
-        timings={"total": time.perf_counter() - t0}, info=info, mass_check=check,
-        n_danger_trajectories=n_danger if danger is not None else None,
-    )
+    return sorted(merged.values(), key=lambda o: (o["axis"], o["side"]))
 
 
 # ---------------------------------------------------------------------- Algorithm 1
