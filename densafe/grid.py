@@ -306,6 +306,75 @@ def _as_periodic(periodic: bool | Sequence[bool] | None, n: int) -> tuple[bool, 
     return tuple(bool(p) for p in per)
 
 
+# ------------------------------------------------- multilinear interpolation, written once
+# The pieces below are inlined (numba IR) into the per-dimension simulation kernels that
+# interpolate a grid table at every RK4 stage: the compiled rollouts
+# (densafe.density.rollout._make_fused) and the compiled verification
+# (densafe.verify._make_mc); ``n`` is there a compile-time constant and the small loops
+# unroll. interp_many and interp_point_ws (``n`` known at run time only) keep the same
+# operations written out: inlined there, the pieces measured 1.14-1.21x slower
+# (benchmarks/kernels.py, BENCHMARKS.md "One source per kernel"). The tests tie all of them
+# together bit for bit.
+@numba.njit(inline="always")
+def off_lattice(v, lo, dx, periodic):  # type: ignore[no-untyped-def]
+    """Whether coordinate ``v`` of an axis starting at ``lo``, spacing ``dx``, cannot be
+    interpolated: not finite, or on a ``periodic`` axis :data:`WRAP_LIMIT` cells or more
+    from ``lo``."""
+    return not math.isfinite(v) or (periodic and not abs((v - lo) / dx) < WRAP_LIMIT)
+
+
+@numba.njit(inline="always")
+def cell_corners(X, q, n, lo, dx, shape, strides, periodic, frac, step, w, off):  # type: ignore[no-untyped-def]
+    """The cell of state ``X[:, q]`` (X (n, Q)) and its ``2^n`` corners: weights into ``w``,
+    flat node numbers into ``off`` (``frac``, ``step``: scratch of ``n``). A state is a
+    column, not a view ``X[:, q]``: a view per state costs its reference counts.
+
+    Bounded axes clamp to the box; periodic axes wrap (the neighbour above the last node is
+    node 0, across the seam). The weights are built by doubling: ``2 + 4 + ... + 2^n``
+    products.
+    """
+    base = 0
+    for k in range(n):
+        t = (X[k, q] - lo[k]) / dx[k]
+        nk = shape[k]
+        if periodic[k]:
+            t = t - nk * np.floor(t / nk)
+            if t >= nk or t < 0.0:  # rounding up to nk; t < 0 never seen below WRAP_LIMIT
+                t = 0.0
+            i = int(t)
+            if i > nk - 1:
+                i = nk - 1
+            frac[k] = t - i
+            step[k] = strides[k] if i < nk - 1 else -(nk - 1) * strides[k]
+        else:
+            top = nk - 1
+            t = min(max(t, 0.0), float(top))
+            i = min(int(t), top - 1)
+            frac[k] = t - i
+            step[k] = strides[k]
+        base += i * strides[k]
+    w[0] = 1.0
+    off[0] = base
+    cnt = 1
+    for k in range(n):
+        fk = frac[k]
+        sk = step[k]
+        for j in range(cnt):
+            w[j + cnt] = w[j] * fk
+            off[j + cnt] = off[j] + sk
+            w[j] *= 1.0 - fk
+        cnt *= 2
+
+
+@numba.njit(inline="always")
+def corner_sum(values, c, w, off, ncorner):  # type: ignore[no-untyped-def]
+    """``sum_j w[j] values[c, off[j]]``: component ``c`` of the interpolant."""
+    acc = 0.0
+    for j in range(ncorner):
+        acc += w[j] * values[c, off[j]]
+    return acc
+
+
 @numba.njit(cache=True)
 def interp_many(values, pts, lo, dx, shape, strides, periodic, out, blo, bhi, mode):  # type: ignore[no-untyped-def]
     """Multilinear interpolation of ``values`` (c, N) at the states ``pts`` (n, Q) into ``out``.
@@ -316,7 +385,8 @@ def interp_many(values, pts, lo, dx, shape, strides, periodic, out, blo, bhi, mo
     bounds ``[blo, bhi]`` (per axis, ``-inf``/``inf`` where there are none) or not finite
     is handled by ``mode``: 0 clamp (a non-finite state gives NaN), 1 NaN,
     2 stop and return its index. Returns -1 when every state was interpolated. One fused
-    loop: no per-point call, no allocation.
+    loop: no per-point call, no allocation. (The cell search and the corner weights are
+    :func:`cell_corners`'s operations, written out: see the note above it.)
     """
     n = pts.shape[0]
     nc = values.shape[0]
@@ -395,7 +465,7 @@ def interp_point_ws(  # type: ignore[no-untyped-def]
 
     Allocation-free for loops that interpolate one state at a time (compiled simulators):
     the scratch comes from :func:`interp_workspace`. A non-finite state gives NaN. Tested
-    equal to :func:`interp_many` bit for bit.
+    equal to :func:`interp_many` bit for bit (written out as it: see :func:`cell_corners`).
     """
     n = x.shape[0]
     nc = values.shape[0]

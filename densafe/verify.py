@@ -38,7 +38,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
 from densafe.errors import InvalidArgumentType, InvalidInput
-from densafe.grid import WRAP_LIMIT, Grid
+from densafe.grid import Grid, cell_corners, corner_sum, off_lattice
+from densafe.integrators import rk4_stage, rk4_step, rk4_update
 from densafe.policy import GridPolicy
 from densafe.problem import QuadraticCost, SafeControlProblem
 from densafe.resources import check_memory, check_steps
@@ -310,6 +311,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
         h6 = dt / 6.0
         x = np.empty(n)
         xs = np.empty(n)
+        xs2 = xs.reshape((n, 1))  # the stage state as a column (cell_corners)
         k1 = np.empty(n)
         k2 = np.empty(n)
         k3 = np.empty(n)
@@ -334,67 +336,22 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
             wt = 1.0
             for k in range(n_steps):
                 for st in range(4):
-                    if st == 0:
-                        for a in range(n):
-                            xs[a] = x[a]
-                    elif st == 1:
-                        for a in range(n):
-                            xs[a] = x[a] + hh * k1[a]
-                    elif st == 2:
-                        for a in range(n):
-                            xs[a] = x[a] + hh * k2[a]
-                    else:
-                        for a in range(n):
-                            xs[a] = x[a] + dt * k3[a]
-                    if USE_GRID:  # u(xs): interp_point_ws, written out
+                    for a in range(n):
+                        xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, dt)
+                    if USE_GRID:  # u(xs): interp_point_ws's arithmetic (inlined)
                         finite = True
                         for a in range(n):
-                            v = xs[a]
-                            if not math.isfinite(v) or (
-                                    periodic[a] and not abs((v - lo[a]) / dx[a]) < WRAP_LIMIT):
+                            if off_lattice(xs[a], lo[a], dx[a], periodic[a]):
                                 finite = False
                         if not finite:
                             for j in range(m):
                                 u[j] = np.nan
                         else:
-                            base = 0
-                            for a in range(n):
-                                t = (xs[a] - lo[a]) / dx[a]
-                                nk = shape[a]
-                                if periodic[a]:
-                                    t = t - nk * np.floor(t / nk)
-                                    if t >= nk or t < 0.0:
-                                        t = 0.0
-                                    ii = int(t)
-                                    if ii > nk - 1:
-                                        ii = nk - 1
-                                    frac[a] = t - ii
-                                    # the neighbour above the last node is node 0
-                                    stp[a] = strides[a] if ii < nk - 1 else -(nk - 1) * strides[a]
-                                else:
-                                    top = nk - 1
-                                    t = min(max(t, 0.0), float(top))
-                                    ii = min(int(t), top - 1)
-                                    frac[a] = t - ii
-                                    stp[a] = strides[a]
-                                base += ii * strides[a]
-                            w[0] = 1.0
-                            off[0] = base
-                            cnt = 1
-                            for a in range(n):
-                                fa = frac[a]
-                                sa = stp[a]
-                                for j in range(cnt):
-                                    w[j + cnt] = w[j] * fa
-                                    off[j + cnt] = off[j] + sa
-                                    w[j] *= 1.0 - fa
-                                cnt *= 2
+                            cell_corners(xs2, 0, n, lo, dx, shape, strides, periodic, frac,
+                                         stp, w, off)
                             if not commit:
                                 for j in range(m):
-                                    acc = 0.0
-                                    for b in range(ncorner):
-                                        acc += w[b] * table[j, off[b]]
-                                    u[j] = acc
+                                    u[j] = corner_sum(table, j, w, off, ncorner)
                             else:  # GridPolicy mode "commit": commit_many, written out
                                 split = False
                                 for j in range(m):
@@ -447,7 +404,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
                         rhs(xs, u, p, k4)
                 finite = True
                 for a in range(n):
-                    v = x[a] + h6 * (k1[a] + 2.0 * (k2[a] + k3[a]) + k4[a])
+                    v = rk4_update(x[a], k1[a], k2[a], k3[a], k4[a], h6)
                     if not math.isfinite(v):
                         finite = False
                     if periodic[a] and math.isfinite(v):
@@ -536,12 +493,7 @@ def _mc_kernel(use_grid: bool, *args: Any) -> None:
 
 
 # ---------------------------------------------------------------------- vectorized engine
-def _rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
-    a = f(x)
-    b = f(x + (0.5 * h) * a)
-    c = f(x + (0.5 * h) * b)
-    d = f(x + h * c)
-    return x + (h / 6.0) * (a + 2.0 * (b + c) + d)
+_rk4_step = rk4_step  # densafe.integrators
 
 
 def _wrap(x: Array, grid: Grid | None) -> Array:

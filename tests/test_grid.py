@@ -105,3 +105,44 @@ def test_far_periodic_coordinates_never_read_outside_the_table():
                        2) == 0
     with pytest.raises(ValueError, match="too far out on the periodic axis 0"):
         GridPolicy(g, table, "raise")(x[:, 0])
+
+
+def test_inlined_interpolation_pieces_equal_interp_many_bit_for_bit():
+    # cell_corners + corner_sum (inlined into the compiled rollout and verification
+    # kernels) against interp_many, on a grid with a periodic axis, states in and out of
+    # the box and across the seam
+    import numba
+
+    from densafe.grid import cell_corners, corner_sum, interp_many, off_lattice
+
+    @numba.njit
+    def pieces(values, pts, lo, dx, shape, strides, per, out):  # one state at a time
+        n = pts.shape[0]
+        frac, step = np.empty(n), np.empty(n, np.int64)
+        w, off = np.empty(1 << n), np.empty(1 << n, np.int64)
+        for q in range(pts.shape[1]):
+            bad = False
+            for k in range(n):
+                if off_lattice(pts[k, q], lo[k], dx[k], per[k]):
+                    bad = True
+            for c in range(values.shape[0]):
+                out[c, q] = np.nan
+            if not bad:
+                cell_corners(pts, q, n, lo, dx, shape, strides, per, frac, step, w, off)
+                for c in range(values.shape[0]):
+                    out[c, q] = corner_sum(values, c, w, off, 1 << n)
+
+    g = Grid([-1.0, 0.0, -np.pi], [2.0, 1.0, np.pi], (7, 5, 9), periodic=[False, False, True])
+    rng = np.random.default_rng(8)
+    values = rng.uniform(-3, 3, (2, g.size))
+    pts = np.stack([rng.uniform(-1.5, 2.5, 4000), rng.uniform(-0.2, 1.2, 4000),
+                    rng.uniform(-12.0, 12.0, 4000)])
+    pts[:, :4] = [[np.nan, 0.0, 2.0, 2.0], [0.5, np.inf, 1.0, 0.0], [0.0, 0.0, np.pi, 1e300]]
+    lo, dx, shape, strides, per = g.kernel_constants()
+    ref, got = np.empty((2, pts.shape[1])), np.empty((2, pts.shape[1]))
+    inf = np.full(3, np.inf)
+    assert interp_many(values, pts, lo, dx, shape, strides, per, ref, -inf, inf, 0) == -1
+    pieces(values, pts, lo, dx, shape, strides, per, got)
+    np.testing.assert_array_equal(got, ref)
+    assert np.isnan(ref[:, :2]).all() and np.isnan(ref[:, 3]).all()
+    assert np.isfinite(ref[:, 4:]).all()

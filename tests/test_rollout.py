@@ -124,3 +124,25 @@ def test_danger_is_checked_at_every_substep_against_the_closed_form():
     assert rollout(lambda x: W @ x, x0, t_s=0.5, n_steps=3).entered_danger is None
     with pytest.raises(ValueError, match="danger"):
         rollout(lambda x: W @ x, x0, t_s=0.5, n_steps=3, danger=lambda x: np.zeros(3, bool))
+
+
+def test_rk4_step_has_order_four_and_euler_one():
+    # dx/dt = A x (a damped rotation): the global error at t = 1 against expm, fitted
+    # slope of log(error) against log(h)
+    from scipy.linalg import expm
+
+    from densafe.integrators import euler_step, rk4_step
+
+    A = np.array([[-0.1, 2.0], [-2.0, -0.1]])
+    x0 = np.array([[1.0, 0.3], [0.0, -0.7]])
+    exact = expm(A) @ x0
+    for step, order in ((rk4_step, 4), (euler_step, 1)):
+        errs, hs = [], []
+        for n in (20, 40, 80, 160):
+            x = x0.copy()
+            for _ in range(n):
+                x = step(lambda y: A @ y, x, 1.0 / n)
+            errs.append(np.abs(x - exact).max())
+            hs.append(1.0 / n)
+        slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+        assert abs(slope - order) < 0.15, (step.__name__, slope)

@@ -37,7 +37,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
-from densafe.grid import WRAP_LIMIT, Grid
+from densafe.grid import Grid, cell_corners, corner_sum, off_lattice
+from densafe.integrators import euler_step, rk4_stage, rk4_step, rk4_update
 from densafe.policy import OUTSIDE_MODES, GridPolicy
 from densafe.resources import check_memory, check_steps
 from densafe.tasks import run_tasks, thread_count
@@ -225,19 +226,8 @@ def closed_loop(
     return ClosedLoop(dynamics, policy, parts)
 
 
-def _rk4(f: ClosedLoopFn, x: Array, h: float) -> Array:
-    k1 = f(x)
-    k2 = f(x + (0.5 * h) * k1)
-    k3 = f(x + (0.5 * h) * k2)
-    k4 = f(x + h * k3)
-    return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-
-
-def _euler(f: ClosedLoopFn, x: Array, h: float) -> Array:
-    return x + h * f(x)
-
-
-_METHODS = {"rk4": _rk4, "euler": _euler}
+_rk4 = rk4_step  # the integrators (densafe.integrators), by name
+_METHODS = {"rk4": rk4_step, "euler": euler_step}
 
 
 # ------------------------------------------------------------------ compiled engine
@@ -273,11 +263,12 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
 
         The policy is the grid table ``table`` (m, nodes), interpolated multilinearly with
         the arithmetic of :func:`densafe.grid.interp_many` (periodic axes wrap, bounded ones
-        clamp; the same roundings, so the engines agree bit for bit), with its out-of-box
-        modes (0 clamp, 1 nan, 2 raise: the trajectory stops, ``ostep[i]`` is the substep
-        and ``ostate[:, i]`` the offending stage state). It is written out here, not called,
-        because a call per stage (4 scratch allocations and the argument reference counts)
-        costs about as much as the rest of the step.
+        clamp; its inlined pieces :func:`~densafe.grid.cell_corners` and
+        :func:`~densafe.grid.corner_sum`, so the engines agree bit for bit), with its
+        out-of-box modes (0 clamp, 1 nan, 2 raise: the trajectory stops, ``ostep[i]`` is the
+        substep and ``ostate[:, i]`` the offending stage state). A call per stage that is not
+        inlined (4 scratch allocations and the argument reference counts) would cost about
+        as much as the rest of the step.
         ``s0`` is the global substep count at entry (a multiple of ``every``). The state after
         global substep ``g`` is written to ``out[:, i, (g - s0) // every - 1]`` when
         ``g % every == 0``; at every sampling-interval end (``g % substeps == 0``) a non-finite
@@ -289,6 +280,7 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
         ncorner = NCORNER
         x = np.empty(n)
         xs = np.empty(n)
+        xs2 = xs.reshape((n, 1))  # the stage state as a column (cell_corners)
         k1 = np.empty(n)
         k2 = np.empty(n)
         k3 = np.empty(n)
@@ -307,25 +299,14 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
             stopped = False
             for s in range(1, nsub + 1):
                 for st in range(nstage):
-                    if st == 0:
-                        for a in range(n):
-                            xs[a] = x[a]
-                    elif st == 1:
-                        for a in range(n):
-                            xs[a] = x[a] + hh * k1[a]
-                    elif st == 2:
-                        for a in range(n):
-                            xs[a] = x[a] + hh * k2[a]
-                    else:
-                        for a in range(n):
-                            xs[a] = x[a] + h * k3[a]
-                    # u(xs): GridPolicy's modes, then interp_many's arithmetic
+                    for a in range(n):
+                        xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, h)  # Euler: st 0
+                    # u(xs): GridPolicy's modes, then interp_many's arithmetic (inlined)
                     finite = True
                     outside = False
                     for a in range(n):
                         v = xs[a]
-                        if not math.isfinite(v) or (
-                                per[a] and not abs((v - lo[a]) / dx[a]) < WRAP_LIMIT):
+                        if off_lattice(v, lo[a], dx[a], per[a]):
                             finite = False
                             outside = True
                         elif v < blo[a] or v > bhi[a]:
@@ -340,42 +321,9 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                         for c in range(m):
                             u[c] = np.nan
                     else:
-                        base = 0
-                        for k in range(n):
-                            t = (xs[k] - lo[k]) / dx[k]
-                            nk = shape[k]
-                            if per[k]:
-                                t = t - nk * np.floor(t / nk)
-                                if t >= nk or t < 0.0:
-                                    t = 0.0
-                                ii = int(t)
-                                if ii > nk - 1:
-                                    ii = nk - 1
-                                frac[k] = t - ii
-                                stp[k] = strides[k] if ii < nk - 1 else -(nk - 1) * strides[k]
-                            else:
-                                top = nk - 1
-                                t = min(max(t, 0.0), float(top))
-                                ii = min(int(t), top - 1)
-                                frac[k] = t - ii
-                                stp[k] = strides[k]
-                            base += ii * strides[k]
-                        w[0] = 1.0
-                        off[0] = base
-                        cnt = 1
-                        for k in range(n):
-                            fk = frac[k]
-                            sk = stp[k]
-                            for j in range(cnt):
-                                w[j + cnt] = w[j] * fk
-                                off[j + cnt] = off[j] + sk
-                                w[j] *= 1.0 - fk
-                            cnt *= 2
+                        cell_corners(xs2, 0, n, lo, dx, shape, strides, per, frac, stp, w, off)
                         for c in range(m):
-                            acc = 0.0
-                            for j in range(ncorner):
-                                acc += w[j] * table[c, off[j]]
-                            u[c] = acc
+                            u[c] = corner_sum(table, c, w, off, ncorner)
                     if st == 0:
                         rhs(xs, u, p, k1)
                     elif st == 1:
@@ -391,7 +339,7 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                         x[a] = x[a] + h * k1[a]
                 else:
                     for a in range(n):
-                        x[a] = x[a] + h6 * (k1[a] + 2.0 * (k2[a] + k3[a]) + k4[a])
+                        x[a] = rk4_update(x[a], k1[a], k2[a], k3[a], k4[a], h6)
                 if wrap_on:
                     for a in range(n):
                         if wper[a]:
