@@ -48,11 +48,14 @@ FIELDS = ("unsafe", "start_unsafe", "left_grid", "diverged", "goal", "clearance"
           "cost", "final")
 
 
-def _base_module(rev: str, path: str, name: str, tmp: pathlib.Path) -> Any:
+def _base_module(rev: str, path: str, name: str, tmp: pathlib.Path,
+                 rename: dict[str, str] | None = None) -> Any:
     """Module ``path`` of git revision ``rev``, imported as ``name`` (its imports resolve to
-    the current package: only its kernel factory is used)."""
+    the current package, or as ``rename`` maps module names: only its kernels are used)."""
     src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{path}"], check=True,
                          capture_output=True, text=True).stdout
+    for old, new in (rename or {}).items():
+        src = src.replace(old, new)
     f = tmp / f"{name}.py"
     f.write_text(src)
     spec = importlib.util.spec_from_file_location(name, f)
@@ -86,10 +89,15 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--only", choices=("all", "simulation", "interpolation"), default="all")
+    ap.add_argument("--only", choices=("all", "simulation", "interpolation", "sweeps"),
+                    default="all")
     args = ap.parse_args()
     numba.set_num_threads(1)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="densafe-kernels-"))
+    if args.only in ("all", "sweeps"):
+        _sweep_cases(args.base, tmp, args.repeats)
+        if args.only == "sweeps":
+            return
     base_r = _base_module(args.base, "densafe/density/rollout.py", "_base_rollout", tmp)
     base_v = _base_module(args.base, "densafe/verify.py", "_base_verify", tmp)
     base_g = _base_module(args.base, "densafe/grid.py", "_base_grid", tmp)
@@ -156,6 +164,71 @@ def main() -> None:
               f"{mc / mb:>8.3f} {lc / lb:>7.3f}  yes")
     if args.only != "simulation":
         _interp_cases(base_g, grid, args.repeats)
+
+
+def _sweep_cases(rev: str, tmp: pathlib.Path, repeats: int) -> None:
+    """Eisenstat's two sweeps (one preconditioned product) of the base revision's kernels
+    (``linsolve._eisenstat``, ``_eisenstat_seam`` and ``compact._c_eisenstat``) against the
+    current one (``hjb._sweeps._eisenstat``, both storage forms), on a 60x40x30x20 upwind
+    system without and with a periodic axis; CPU medians of ``repeats`` x 10 products."""
+    from densafe.grid import Grid
+    from densafe.hjb.compact import UpwindSystem
+    from densafe.hjb.operator import UpwindStencil
+    from densafe.hjb.stencil import StencilSystem
+
+    bl = _base_module(rev, "densafe/hjb/linsolve.py", "_base_linsolve", tmp)
+    bc = _base_module(rev, "densafe/hjb/compact.py", "_base_compact", tmp,
+                      {"densafe.hjb.linsolve": "_base_linsolve"})
+    shape = (60, 40, 30, 20)
+    for label, per in (("no seam", (False,) * 4), ("seam", (False, False, True, False))):
+        g = Grid([-1.0] * 4, [1.0] * 4, shape, periodic=list(per))
+        x = g.points().reshape((4,) + shape)
+        f = np.stack([np.sin(2 * x[1]) + 0.3 * x[0], -x[0] + 0.2 * x[2],
+                      np.cos(x[3]) - x[1], x[2] * x[0] - 0.1])
+        st = UpwindStencil(g)
+        ss = StencilSystem.from_drift(st, f, 0.7)
+        us = UpwindSystem(st, f, 0.7)
+        ss.setup("ilu0")
+        il = ss._ilu["auto"]
+        cilu = us.split_ilu("auto")
+        assert cilu is not None
+        v = np.random.default_rng(1).standard_normal(g.size)
+        t, y = np.empty_like(v), np.empty_like(v)
+
+        def old_table(out: np.ndarray, il: Any = il, v: Any = v, t: Any = t,
+                      y: Any = y) -> Any:
+            if il.seam_rows.size:
+                return bl._eisenstat_seam(il.Lh, il.Uh, il.strides, il.c, il.seam_rows,
+                                          il.seam_cols, il.seam_vals, v, t, y, out)
+            return bl._eisenstat(il.Lh, il.Uh, il.strides, il.c, v, t, y, out)
+
+        def old_compact(out: np.ndarray, s: Any = us, v: Any = v, t: Any = t,
+                        y: Any = y) -> Any:
+            return bc._c_eisenstat(s.H, s.diag, s.dinv, s.strides, s._wr, s._wc, s._wv, v,
+                                   t, y, out)
+
+        tilu = ss.split_ilu("auto")
+        assert tilu is not None
+        cases = {"table": (old_table, lambda out, a=tilu, v=v: a.apply(v, out)),
+                 "compact": (old_compact, lambda out, a=cilu, v=v: a.apply(v, out))}
+        for form, (old, new) in cases.items():
+            outs = [np.empty_like(v), np.empty_like(v)]
+            old(outs[0])
+            new(outs[1])
+            if not np.array_equal(outs[0], outs[1]):
+                raise SystemExit(f"Eisenstat {form} {label}: the kernels disagree")
+            times: list[list[float]] = [[], []]
+            for _ in range(repeats):
+                for j, fn in enumerate((old, new)):
+                    t0 = time.process_time()
+                    for _ in range(10):
+                        fn(outs[j])
+                    times[j].append((time.process_time() - t0) / 10)
+            mb, mc = (statistics.median(tt) for tt in times)
+            lb, lc = (min(tt) for tt in times)
+            name = f"eisenstat {form} {label}"
+            print(f"{name:<26} {1e3 * mb:>8.2f} ms {1e3 * mc:>8.2f} ms  ratio {mc / mb:.3f} "
+                  f"(minima {lc / lb:.3f}), bit-equal")
 
 
 def _interp_cases(base_g: Any, grid: Any, repeats: int) -> None:
