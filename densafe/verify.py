@@ -13,7 +13,7 @@ Two engines:
 - ``"compiled"``: a numba loop over runs, for systems that give a :class:`CompiledSystem`
   (right-hand side, nominal controller and signed distance as ``@njit`` functions); the
   controller is a :class:`~densafe.policy.GridPolicy` (the arithmetic of
-  :func:`densafe.grid.interp_point_ws`, written out in the kernel) or the nominal
+  :func:`densafe.grid.interp_point_ws`, its pieces inlined in the kernel) or the nominal
   controller itself. One kernel per state dimension and controller kind, compiled once
   per process.
 
@@ -274,10 +274,12 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
     (``use_grid``) or the nominal controller, both compile-time constants.
 
     The structure of :func:`densafe.density.rollout._make_fused`: one kernel per
-    ``(ndim, use_grid)``, its small loops unrolled, the policy's interpolation written out
-    in it. A numba-to-numba call that is not inlined passes every array argument as its
-    unpacked fields and increfs/decrefs it: a per-stage call of the interpolation (12
-    arrays) or of a control helper (16) cost more than the rest of the RK4 step.
+    ``(ndim, use_grid)``, its small loops unrolled, the policy's interpolation
+    (:func:`densafe.grid.cell_corners`, :func:`~densafe.grid.corner_sum`) and the RK4 stages
+    (:mod:`densafe.integrators`) inlined into it. A numba-to-numba call that is not inlined
+    passes every array argument as its unpacked fields and increfs/decrefs it: a per-stage
+    call of the interpolation (12 arrays) or of a control helper (16) cost more than the
+    rest of the RK4 step.
     The system's ``rhs``, ``nominal`` and ``distance`` come in as dispatcher arguments:
     their types name them, so they are called directly and inlined.
     """
@@ -292,8 +294,8 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
         """Simulate every column of ``x0`` (n, N) for ``n_steps`` RK4 steps of ``dt``.
 
         The input is the grid table ``table`` (m, nodes) interpolated with the
-        arithmetic of :func:`densafe.grid.interp_point_ws` (the same operations in the
-        same order, so the same bits), or, when ``commit``, with that of
+        arithmetic of :func:`densafe.grid.interp_point_ws` (its pieces, inlined: the same
+        operations in the same order, so the same bits), or, when ``commit``, with that of
         :func:`densafe.policy.commit_many` (the nearest corner in a cell whose corner
         inputs of some ``j`` span more than ``gap[j]``), or ``nominal``; clipped to
         ``[u_lo, u_hi]`` when ``clip``. Per run: ``clear`` the smallest ``distance``,
