@@ -32,8 +32,8 @@ Methods (``LinearSolverSettings.method``):
     ``||L D~^{-1} U - (that product restricted to the pattern)||``, the ILU(0) error
     matrix (Saad 2003, sec. 10.3).
     With ``preconditioner="mg"`` BiCGSTAB is right-preconditioned by one cycle of an
-    aggregation (geometric) multigrid (:class:`_Multigrid`): level ``l + 1`` pairs the
-    nodes of level ``l`` along every axis with at least 6 nodes (semicoarsening of the
+    aggregation (geometric) multigrid (:mod:`densafe.hjb.multigrid`): level ``l + 1`` pairs
+    the nodes of level ``l`` along every axis with at least 6 nodes (semicoarsening of the
     short axes), its matrix is the Galerkin product ``P^T A P`` with the piecewise-constant
     ``P``, which for the upwind operator is the upwind operator of the coarse grid with the
     face-averaged drift, again a (2n+1)-point M-matrix (so the same stencil kernels, ILU(0)
@@ -69,9 +69,9 @@ multigrid (``"mg"`` only)      ~``0.3 (S + ILU)``     coarse levels (<= 1/2 of t
 In all, about 152 B/node of tables [4-D] held while the solve runs, plus the Krylov
 vectors. The upwind system of policy iteration is held instead in the compact form of
 :mod:`densafe.hjb.compact` (``8 n + 32`` B/node [64], no slot table; the same matrix, the
-same ILU(0), the same iterations), which implements :class:`SplitILU` directly; this
-module's slot table serves every other matrix (the adjoint's transpose, coarse multigrid
-levels, any :class:`StencilSystem` given by a user).
+same ILU(0), the same iterations), which implements :class:`SplitILU` directly; the slot
+table of :mod:`densafe.hjb.stencil` serves every other matrix (the adjoint's transpose,
+coarse multigrid levels, any :class:`StencilSystem` given by a user).
 
 **Periodic axes.** On a periodic axis the neighbours across the seam are not at the fixed
 slot offsets. Those couplings (only on the boundary faces of periodic axes) are held as a
