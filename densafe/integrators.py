@@ -33,7 +33,29 @@ Array = NDArray[np.float64]
 
 
 def rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
-    """One classical RK4 step of ``dx/dt = f(x)`` from ``x`` (n, N) with step ``h``."""
+    """One classical RK4 step of ``dx/dt = f(x)``.
+
+    Parameters
+    ----------
+    f : callable
+        Vectorized right-hand side, ``(n, N) -> (n, N)``.
+    x : ndarray, shape (n, N)
+        The states (one column each).
+    h : float
+        The step.
+
+    Returns
+    -------
+    ndarray, shape (n, N)
+        ``x + (h/6) (k1 + 2 (k2 + k3) + k4)`` (module docstring).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = rk4_step(lambda y: -y, np.array([[1.0]]), 0.1)
+    >>> bool(abs(x[0, 0] - np.exp(-0.1)) < 1e-6)
+    True
+    """
     k1 = f(x)
     k2 = f(x + (0.5 * h) * k1)
     k3 = f(x + (0.5 * h) * k2)
@@ -42,7 +64,7 @@ def rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
 
 
 def euler_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
-    """One forward Euler step ``x + h f(x)``."""
+    """One forward Euler step ``x + h f(x)`` (arguments as :func:`rk4_step`)."""
     return x + h * f(x)
 
 
