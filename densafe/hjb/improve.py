@@ -18,8 +18,9 @@ Three ways to minimize it, from the most to the least structure:
   :class:`~densafe.problem.QuadraticCost` pair gives this form directly
   (:meth:`AffineQuadraticModel.from_typed`); for plain callables
   :func:`probe_affine_quadratic` recovers it by evaluating ``F`` and ``C`` at a few inputs.
-- **Lattice search** (:func:`improve_by_search`) over a finite set of inputs.
-- **Refinement** (:func:`refine_search`) of a lattice minimizer by vectorized golden-section
+- **Lattice search** (``_search`` on :func:`hamiltonian_from_value`) over a finite set of
+  inputs.
+- **Refinement** (``_refine``) of a lattice minimizer by vectorized golden-section
   search per input axis, inside the neighbouring lattice cells.
 
 Every path compares its result with the present policy on the true ``H`` (or takes the
@@ -55,11 +56,9 @@ __all__ = [
     "hamiltonian_from_value",
     "improve_compact",
     "improve_affine_quadratic",
-    "improve_by_search",
     "improve_model",
     "input_lattice",
     "probe_affine_quadratic",
-    "refine_search",
     "upwind_hamiltonian",
 ]
 
@@ -603,46 +602,11 @@ def input_lattice(u_lo: Array, u_hi: Array, n: int) -> Array:
     return np.stack([g.ravel() for g in mesh], axis=1)
 
 
-def _hamiltonian_of(
-    x: Array, dynamics: Dynamics, cost: Cost, Dp: Array, Dm: Array
-) -> Callable[[Array], Array]:
-    def H(u: Array) -> Array:
-        c = np.asarray(cost(x, u), dtype=float)
-        return upwind_hamiltonian(c, np.asarray(dynamics(x, u), dtype=float), Dp, Dm)
-
-    return H
-
-
-def improve_by_search(
-    x: Array,
-    dynamics: Dynamics,
-    cost: Cost,
-    Dp: Array,
-    Dm: Array,
-    candidates: Array,
-    current: Array | None = None,
-) -> Array:
-    """Minimize the upwind Hamiltonian over a finite set of inputs, node by node.
-
-    Parameters
-    ----------
-    candidates : ndarray, shape (c, m)
-        Inputs to try at every node (e.g. :func:`input_lattice`).
-    current : ndarray, shape (m, *b), optional
-        Tried first and kept on ties, so the step never increases ``H`` over the present
-        policy.
-
-    Returns
-    -------
-    ndarray, shape (m, *b)
-    """
-    return _search(_hamiltonian_of(x, dynamics, cost, Dp, Dm), x.shape[1:], candidates,
-                   current)
-
-
 def _search(H: Callable[[Array], Array], batch: tuple[int, ...], candidates: Array,
             current: Array | None) -> Array:
-    """:func:`improve_by_search` for any ``H``; the lattice inputs are made one at a time."""
+    """Minimize ``H`` over the inputs ``candidates`` (c, m), node by node on ``batch``;
+    ``current`` (m, *batch), when given, is tried first and kept on ties, so the step never
+    increases ``H`` over the present policy. The lattice inputs are made one at a time."""
     m = candidates.shape[1]
 
     def trials() -> Iterable[Array]:
@@ -656,51 +620,19 @@ def _search(H: Callable[[Array], Array], batch: tuple[int, ...], candidates: Arr
     return best
 
 
-def refine_search(
-    x: Array,
-    dynamics: Dynamics,
-    cost: Cost,
-    Dp: Array,
-    Dm: Array,
-    start: Array,
-    u_lo: Array,
-    u_hi: Array,
-    step: Array,
-    tol: Array,
-    *,
-    sweeps: int = 1,
-) -> Array:
+def _refine(H: Callable[[Array], Array], start: Array, u_lo: Array, u_hi: Array, step: Array,
+            tol: Array, sweeps: int) -> Array:
     """Refine inputs by golden-section search per input axis, never increasing ``H``.
 
     Axis by axis (``sweeps`` passes over the axes), ``H`` is minimized over
-    ``u_j in [start_j - step_j, start_j + step_j]`` clipped to the box, the other inputs
-    held, by golden-section search on all nodes at once (one evaluation of ``F`` and ``C``
-    per section step) until the bracket is narrower than ``tol_j``. When ``start`` is a
-    lattice minimizer of ``H`` with lattice spacing ``step``, the bracket holds a local
-    minimizer and the result is within ``tol_j / 2`` of one where ``H`` is unimodal in
-    the bracket. A node keeps its ``start`` input unless the search finds a strictly
-    smaller ``H``.
-
-    Parameters
-    ----------
-    x : ndarray, shape (n, *b)
-    Dp, Dm : ndarray, shape (n, *b)
-    start : ndarray, shape (m, *b)
-    u_lo, u_hi, step, tol : ndarray, shape (m,)
-        The box, the half-width of the bracket and the final bracket width per axis.
-    sweeps : int
-
-    Returns
-    -------
-    ndarray, shape (m, *b)
+    ``u_j in [start_j - step_j, start_j + step_j]`` clipped to the box ``[u_lo, u_hi]``, the
+    other inputs held, by golden-section search on all nodes at once (one evaluation of
+    ``H`` per section step) until the bracket is narrower than ``tol_j``. When ``start`` is
+    a lattice minimizer of ``H`` with lattice spacing ``step``, the bracket holds a local
+    minimizer and the result is within ``tol_j / 2`` of one where ``H`` is unimodal in the
+    bracket. A node keeps its ``start`` input unless the search finds a strictly smaller
+    ``H``.
     """
-    return _refine(_hamiltonian_of(x, dynamics, cost, Dp, Dm), start, u_lo, u_hi, step, tol,
-                   sweeps)
-
-
-def _refine(H: Callable[[Array], Array], start: Array, u_lo: Array, u_hi: Array, step: Array,
-            tol: Array, sweeps: int) -> Array:
-    """:func:`refine_search` for any ``H``."""
     u = np.array(start, dtype=float)
     h_u = _finite_or_inf(H(u))
     m = u.shape[0]
