@@ -14,10 +14,12 @@ On that layout:
   on axis k ``-max(f_k, 0)/dx_k``, backward ``-max(-f_k, 0)/dx_k``, diagonal ``kappa`` plus
   their magnitudes; a neighbour past a bounded edge contributes nothing) and solved by a
   PETSc KSP (:class:`KSPSettings`: BiCGSTAB with block-Jacobi/ILU(0) by default);
-- policy improvement runs on each rank's nodes with the one-sided differences of ``V``
-  taken from the ``DMDA``'s ghosted local vector, with the serial improvement functions
-  of :mod:`densafe.hjb.improve` (:func:`solve_hjb_petsc`, the stopping test of
-  :func:`densafe.solve_hjb`);
+- policy improvement is the serial one (:func:`densafe.solve_hjb`: the fused exact step
+  :func:`~densafe.hjb.improve.improve_compact`, or the lattice search and refinement on
+  :func:`~densafe.hjb.improve.hamiltonian_from_value`), run on each rank's ghosted box
+  (the ``DMDA``'s local vector of ``V``): every owned node sees its neighbours there, so
+  its input is the serial one bit for bit; the ghost nodes' inputs are dropped
+  (:func:`solve_hjb_petsc`, the stopping test of :func:`densafe.solve_hjb`);
 - the discrete adjoint ``(kappa I - A_u)^T rho = phi_+`` is solved on the transposed
   matrix (:func:`density_adjoint_petsc`);
 - KDE splits the trajectories over the ranks: every rank draws the same initial states
@@ -54,11 +56,14 @@ from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid
 from densafe.hjb.improve import (
     AffineQuadraticModel,
-    improve_by_search,
-    improve_model,
+    CompactModel,
+    GridWalk,
+    _refine,
+    _search,
+    hamiltonian_from_value,
+    improve_compact,
     input_lattice,
     probe_affine_quadratic,
-    refine_search,
 )
 from densafe.hjb.solver import HJBSettings, HJBSolution
 from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem, as_input_box
@@ -309,6 +314,42 @@ class GridLayout:
         self.da.globalToLocal(self._gvec, self._lvec)
         return np.array(self._lvec.getArray(readonly=True)).reshape(self.ghost_shape)
 
+    @cached_property
+    def ghost_walk(self) -> GridWalk:
+        """The ghosted box as a :class:`~densafe.hjb.improve.GridWalk` for the fused
+        improvement kernels: split axes bounded (the DMDA's ghosts hold the neighbours,
+        periodic wraps included; past a bounded edge there is none), riding axes as the
+        grid's."""
+        _, dx, _, _, _ = self.grid.kernel_constants()
+        shape = np.asarray(self.ghost_shape, dtype=np.int64)
+        strides = np.ones(shape.size, dtype=np.int64)
+        for k in range(shape.size - 2, -1, -1):
+            strides[k] = strides[k + 1] * shape[k + 1]
+        periodic = np.array([k >= self.d and self.grid.periodic[k]
+                             for k in range(self.grid.ndim)], dtype=np.bool_)
+        return GridWalk(shape, strides, periodic, np.ascontiguousarray(dx, dtype=float))
+
+    def ghost_points(self) -> Array:
+        """Coordinates of the ghosted box's nodes, shape ``(n, *ghost_shape)`` (a ghost
+        across a periodic seam has the coordinates of the node it copies)."""
+        axes = []
+        for k in range(self.grid.ndim):
+            first = self.owned[k].start - self.in_ghost[k].start
+            idx = (first + np.arange(self.ghost_shape[k])) % self.grid.shape[k]
+            axes.append(self.grid.axes[k][idx])
+        return np.stack(np.meshgrid(*axes, indexing="ij"))
+
+    def to_ghost_box(self, block: Array, lead: int = 0) -> Array:
+        """An owned block ``(*lead_shape, *shape)`` extended to the ghosted box by
+        repeating its edge values: for inputs at ghost nodes whose results are dropped."""
+        width = [(0, 0)] * lead + [(g.start, gs - g.stop) for g, gs in
+                                   zip(self.in_ghost, self.ghost_shape, strict=True)]
+        return np.pad(np.asarray(block, dtype=float), width, mode="edge")
+
+    def owned_of_ghost(self, ghost: Array, lead: int = 0) -> Array:
+        """The owned block of a field on the ghosted box (contiguous)."""
+        return np.ascontiguousarray(ghost[(slice(None),) * lead + self.in_ghost])
+
     def _padded(self, ghost: Array, fill: float) -> Array:
         """Pad the ghosted box by one layer: ``fill`` past a bounded edge (and on split
         axes, where the DMDA's ghosts already carry periodic wraps), wrap on riding
@@ -472,41 +513,71 @@ class _KSP:
 
 # ----------------------------------------------------------------- policy iteration
 class _Improver:
+    """One improvement strategy on a rank's ghosted box, chosen once per solve:
+    ``improve(V_ghost, current_ghost) -> u_ghost``, as the serial ones of
+    :func:`densafe.solve_hjb`."""
+
     name: str = ""
     detail: str = ""
     resolution: float = 0.0
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
+    def improve(self, V: Array, current: Array | None) -> Array:
         raise NotImplementedError
 
 
 class _Exact(_Improver):
-    def __init__(self, model: AffineQuadraticModel, lo: Array, hi: Array, name: str,
-                 detail: str) -> None:
-        self.model, self.lo, self.hi, self.name, self.detail = model, lo, hi, name, detail
+    """The exact affine-quadratic step fused with the differences of V (compact model)."""
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
-        return improve_model(self.model, Dp, Dm, self.lo, self.hi, current)
+    def __init__(self, lay: GridLayout, model: AffineQuadraticModel, lo: Array, hi: Array,
+                 name: str, detail: str) -> None:
+        self.walk = lay.ghost_walk
+        if model.shape == lay.ghost_shape:
+            self.model = CompactModel.of(model)
+        else:  # a model of the owned nodes (probed): its edge values at the ghosts
+            n, m, N = model.G.shape
+            gs = lay.ghost_shape
+            Gn = int(np.prod(gs, dtype=np.int64))
+
+            def ext(f: Array, c: int) -> Array:
+                return lay.to_ghost_box(f.reshape((c,) + lay.shape), 1).reshape(c, Gn)
+
+            self.model = CompactModel.of_fields(model.origin, ext(model.a, n),
+                                                ext(model.G.reshape(n * m, N), n * m),
+                                                ext(model.g, m),
+                                                ext(model.R.reshape(m * m, N), m * m), gs)
+        self.lo, self.hi, self.name, self.detail = lo, hi, name, detail
+
+    def improve(self, V: Array, current: Array | None) -> Array:
+        return improve_compact(self.model, V, self.walk, self.lo, self.hi, current)
 
 
 class _Search(_Improver):
-    def __init__(self, x: Array, dynamics: Any, cost: Any, lo: Array, hi: Array,
+    """Lattice search, then golden-section refinement, on ``H`` from V (compiled loop)."""
+
+    def __init__(self, lay: GridLayout, dynamics: Any, cost: Any, lo: Array, hi: Array,
                  n_candidates: int, refine_tol: float | None, detail: str) -> None:
-        self.x, self.dynamics, self.cost, self.lo, self.hi = x, dynamics, cost, lo, hi
+        self.x = lay.ghost_points()
+        self.walk = lay.ghost_walk
+        self.dynamics, self.cost, self.lo, self.hi = dynamics, cost, lo, hi
         self.candidates = input_lattice(lo, hi, n_candidates)
         span = hi - lo
         self.step = span / (n_candidates - 1)
         self.tol = None if refine_tol is None else refine_tol * span
         self.name = "lattice" if refine_tol is None else "search"
         self.resolution = 0.0 if refine_tol is None else 2.0 * refine_tol
-        self.detail = detail
+        lat = f"lattice of {n_candidates} inputs per axis"
+        self.detail = detail + (
+            f"; {lat}" if refine_tol is None
+            else f"; {lat}, golden-section refinement to {refine_tol:.2g} of the input range"
+        )
 
-    def improve(self, Dp: Array, Dm: Array, current: Array | None) -> Array:
-        u = improve_by_search(self.x, self.dynamics, self.cost, Dp, Dm, self.candidates, current)
+    def improve(self, V: Array, current: Array | None) -> Array:
+        H = hamiltonian_from_value(self.x, self.dynamics, self.cost, V, self.walk)
+        u = _search(H, self.x.shape[1:], self.candidates, current)
         if self.tol is None:
             return u
-        return refine_search(self.x, self.dynamics, self.cost, Dp, Dm, u, self.lo, self.hi,
-                             self.step, self.tol, sweeps=1 if self.lo.size == 1 else 2)
+        return _refine(H, u, self.lo, self.hi, self.step, self.tol,
+                       1 if self.lo.size == 1 else 2)
 
 
 def _choose_improver(lay: GridLayout, x: Array, dynamics: Any, cost: Any, lo: Array,
@@ -518,14 +589,14 @@ def _choose_improver(lay: GridLayout, x: Array, dynamics: Any, cost: Any, lo: Ar
     why = "improvement='search' requested"
     if st.improvement != "search":
         if typed:
-            model = AffineQuadraticModel.from_typed(x, dynamics, cost, lo, hi)
-            return _Exact(model, lo, hi, "typed-exact", "ControlAffine dynamics and a "
+            model = AffineQuadraticModel.from_typed(lay.ghost_points(), dynamics, cost, lo, hi)
+            return _Exact(lay, model, lo, hi, "typed-exact", "ControlAffine dynamics and a "
                           "QuadraticCost")
         probe = probe_affine_quadratic(x, dynamics, cost, lo, hi, rtol=st.probe_rtol,
                                        samples=st.probe_samples)
         if lay.all(probe.model is not None):
             assert probe.model is not None
-            return _Exact(probe.model, lo, hi, "probed-exact", "probed: " + probe.message)
+            return _Exact(lay, probe.model, lo, hi, "probed-exact", "probed: " + probe.message)
         msg = probe.message if probe.model is None else "failed on another rank"
         if st.improvement == "exact":
             raise InvalidInput(
@@ -536,7 +607,8 @@ def _choose_improver(lay: GridLayout, x: Array, dynamics: Any, cost: Any, lo: Ar
     tol = st.refine_tol
     if tol is None:
         tol = 0.01 * float(np.min(grid.spacing / (grid.hi - grid.lo)))
-    return _Search(x, dynamics, cost, lo, hi, st.n_candidates, tol if st.refine else None, why)
+    return _Search(lay, dynamics, cost, lo, hi, st.n_candidates, tol if st.refine else None,
+                   why)
 
 
 def _fields(x: Array, dynamics: Any, cost: Any, u: Array) -> tuple[Array, Array]:
@@ -636,8 +708,10 @@ class PolicyIteration:
         return self._ksp
 
     def improve(self, V: Array, current: Array | None) -> Array:
-        Dp, Dm = self.layout.differences(V)
-        return self.improver.improve(Dp, Dm, current)
+        """The improved policy on the owned nodes: the serial step on the ghosted box."""
+        lay = self.layout
+        cur = None if current is None else lay.to_ghost_box(current, 1)
+        return lay.owned_of_ghost(self.improver.improve(lay.ghosted(V), cur), 1)
 
     def evaluate(self, drift: Array, rhs: Array, V0: Array | None,
                  rtol: float) -> tuple[Array, _SolveInfo, float, float]:
@@ -927,20 +1001,57 @@ def density_kde_petsc(
     """
     from mpi4py import MPI
 
-    from densafe.density.kde import check_bandwidth, default_bandwidth
+    from densafe.density.kde import check_bandwidth
     from densafe.density.result import DensityResult, MassCheck
-    from densafe.density.rollout import closed_loop, horizon_steps, rollout
-    from densafe.density.stationary import (
-        KDE_MASS_RTOL,
-        PILOT_TRAJECTORIES,
-        density_kde,
-        kde_sample_weights,
-    )
-    from densafe.supply import as_generator
+    from densafe.density.stationary import KDE_MASS_RTOL
 
     lay = layout
     t0 = time.perf_counter()
     opts = dict(options)
+    X0, M, t_s, masses = _kde_samples(grid, supply, kappa, opts)
+    N = int(X0.shape[1])
+    h = opts.pop("bandwidth", None)
+    if h is None:
+        h = _serial_bandwidth(grid, dynamics, policy, X0, M, t_s, masses, opts)
+    h = check_bandwidth(h, grid.ndim, grid)
+    share = _kde_share(lay, grid, dynamics, policy, supply, kappa, X0, M, h, opts)
+    total = np.empty_like(share.rho)
+    lay.comm.Allreduce(share.rho, total, op=MPI.SUM)
+    outflow = lay.sum(share.outflow)
+    cost = lay.sum(share.cost)
+    n_danger = int(lay.comm.allreduce(share.n_danger, op=MPI.SUM))
+    offenders = sorted(o for part in lay.comm.allgather(share.offenders) for o in part)[:10]
+    deposited = float(masses.sum() * N)
+    measured = float(total.sum() * grid.cell_volume)
+    check = MassCheck.compare(
+        "kde", deposited - outflow, measured, outflow, KDE_MASS_RTOL, scale=deposited,
+        detail=f"{100 * outflow / deposited:.3g}% of the sampled mass left the grid",
+    )
+    danger = opts.get("danger")
+    info: dict[str, Any] = {"bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N,
+                            "outflow": outflow, "outflow_fraction": outflow / deposited,
+                            "ranks": lay.nranks, "outside": _merge_outside(lay, share.outside)}
+    if opts.get("running_cost") is not None:
+        info["cost"] = cost
+    if danger is not None:
+        info["danger_trajectories"] = offenders
+        info["danger_starts"] = [X0[:, i].tolist() for i, _ in offenders]
+    return DensityResult(
+        density=total, method="kde", total_mass=measured, expected_mass=supply.total / kappa,
+        captured_fraction=float(kappa * deposited / supply.total), n_samples=N * (M + 1),
+        timings={"total": time.perf_counter() - t0}, info=info, mass_check=check,
+        n_danger_trajectories=n_danger if danger is not None else None,
+    )
+
+
+def _kde_samples(grid: Grid, supply: Any, kappa: float,
+                 opts: dict[str, Any]) -> tuple[Array, int, float, Array]:
+    """The initial states (every rank the same), the horizon, ``t_s`` and the sample
+    masses of :func:`density_kde_petsc`; pops its own keys from ``opts``."""
+    from densafe.density.rollout import horizon_steps
+    from densafe.density.stationary import kde_sample_weights
+    from densafe.supply import as_generator
+
     rng = opts.pop("rng", None)
     x0 = opts.pop("x0", None)
     n_traj = opts.pop("n_trajectories", 10_000)
@@ -960,47 +1071,67 @@ def density_kde_petsc(
             raise InvalidInput(f"`x0` must have shape ({grid.ndim}, N), got {X0.shape}")
     N = int(X0.shape[1])
     M = horizon_steps(kappa, t_s, horizon_tol) if n_steps is None else int(n_steps)
-    masses = kde_sample_weights(kappa, t_s, M, supply.total, N)
-    h = opts.pop("bandwidth", None)
-    if h is None:
-        # the serial bandwidth: from the samples of the serial first chunk
-        chunk = max(1, min(N, int(opts.get("max_chunk_bytes", 2e8) // (8 * grid.ndim
-                                                                     * (M + 1)))))
-        first = min(chunk, PILOT_TRAJECTORIES)
-        step = opts.get("step")
-        f = None if step is not None else closed_loop(dynamics, policy)
-        ro = rollout(f, X0[:, :first], t_s=t_s, n_steps=M, substeps=opts.get("substeps", 1),
-                     method=opts.get("method", "rk4"), step=step,
-                     wrap=grid.wrap if grid.any_periodic else None)
-        samples = np.ascontiguousarray(ro.states.transpose(1, 2, 0).reshape(grid.ndim, -1))
-        h = default_bandwidth(grid, samples, np.tile(masses, first))
-    h = check_bandwidth(h, grid.ndim, grid)
+    return X0, M, t_s, kde_sample_weights(kappa, t_s, M, supply.total, N)
+
+
+def _serial_bandwidth(grid: Grid, dynamics: Any, policy: Any, X0: Array, M: int, t_s: float,
+                      masses: Array, opts: Mapping[str, Any]) -> Any:
+    """The serial default bandwidth: from the samples of the serial first chunk."""
+    from densafe.density.kde import default_bandwidth
+    from densafe.density.rollout import closed_loop, rollout
+    from densafe.density.stationary import PILOT_TRAJECTORIES
+
+    N = int(X0.shape[1])
+    chunk = max(1, min(N, int(opts.get("max_chunk_bytes", 2e8) // (8 * grid.ndim * (M + 1)))))
+    first = min(chunk, PILOT_TRAJECTORIES)
+    step = opts.get("step")
+    f = None if step is not None else closed_loop(dynamics, policy)
+    ro = rollout(f, X0[:, :first], t_s=t_s, n_steps=M, substeps=opts.get("substeps", 1),
+                 method=opts.get("method", "rk4"), step=step,
+                 wrap=grid.wrap if grid.any_periodic else None)
+    samples = np.ascontiguousarray(ro.states.transpose(1, 2, 0).reshape(grid.ndim, -1))
+    return default_bandwidth(grid, samples, np.tile(masses, first))
+
+
+@dataclass
+class _KDEShare:
+    """One rank's part of the KDE, its masses scaled to the global ``1 / N``."""
+
+    rho: Array
+    outflow: float = 0.0
+    cost: float = 0.0
+    n_danger: int = 0
+    offenders: list[tuple[int, float]] = dataclasses.field(default_factory=list)
+    outside: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+
+def _kde_share(lay: GridLayout, grid: Grid, dynamics: Any, policy: Any, supply: Any,
+               kappa: float, X0: Array, M: int, h: Any, opts: dict[str, Any]) -> _KDEShare:
+    """The serial KDE of this rank's contiguous share of the trajectories."""
+    from densafe.density.stationary import density_kde
+
+    N = int(X0.shape[1])
     bounds = np.linspace(0, N, lay.nranks + 1).round().astype(int)
     a, b = int(bounds[lay.rank]), int(bounds[lay.rank + 1])
-    rho = np.zeros(grid.shape)
-    outflow = 0.0
-    n_danger = 0
-    cost = 0.0
-    offenders: list[tuple[int, float]] = []
-    outside: list[dict[str, Any]] = []
-    if b > a:
-        res = density_kde(grid, dynamics, policy, supply, kappa, x0=X0[:, a:b], bandwidth=h,
-                          n_steps=M, **opts)
-        share = (b - a) / N  # local masses are t_s Phi_+ / (b - a): rescale to 1 / N
-        rho = res.density * share
-        outflow = float(res.info["outflow"]) * share
-        cost = float(res.info.get("cost", 0.0)) * share
-        outside = [o | {"mass": o["mass"] * share} for o in res.info.get("outside", [])]
-        if res.n_danger_trajectories is not None:
-            n_danger = int(res.n_danger_trajectories)
-            offenders = [(int(i) + a, float(t)) for i, t in
+    out = _KDEShare(np.zeros(grid.shape))
+    if b <= a:
+        return out
+    res = density_kde(grid, dynamics, policy, supply, kappa, x0=X0[:, a:b], bandwidth=h,
+                      n_steps=M, **opts)
+    share = (b - a) / N  # local masses are t_s Phi_+ / (b - a): rescale to 1 / N
+    out.rho = res.density * share
+    out.outflow = float(res.info["outflow"]) * share
+    out.cost = float(res.info.get("cost", 0.0)) * share
+    out.outside = [o | {"mass": o["mass"] * share} for o in res.info.get("outside", [])]
+    if res.n_danger_trajectories is not None:
+        out.n_danger = int(res.n_danger_trajectories)
+        out.offenders = [(int(i) + a, float(t)) for i, t in
                          res.info.get("danger_trajectories", [])]
-    total = np.empty_like(rho)
-    lay.comm.Allreduce(rho, total, op=MPI.SUM)
-    outflow = lay.sum(outflow)
-    cost = lay.sum(cost)
-    n_danger = int(lay.comm.allreduce(n_danger, op=MPI.SUM))
-    offenders = sorted(o for part in lay.comm.allgather(offenders) for o in part)[:10]
+    return out
+
+
+def _merge_outside(lay: GridLayout, outside: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The ranks' records of mass that left the grid, merged per (axis, side)."""
     merged: dict[tuple[int, str], dict[str, Any]] = {}
     for part in lay.comm.allgather(outside):
         for o in part:
@@ -1011,28 +1142,7 @@ def density_kde_petsc(
                 far = min if o["side"] == "lo" else max
                 merged[key]["mass"] += o["mass"]
                 merged[key]["farthest"] = far(merged[key]["farthest"], o["farthest"])
-    deposited = float(masses.sum() * N)
-    measured = float(total.sum() * grid.cell_volume)
-    check = MassCheck.compare(
-        "kde", deposited - outflow, measured, outflow, KDE_MASS_RTOL, scale=deposited,
-        detail=f"{100 * outflow / deposited:.3g}% of the sampled mass left the grid",
-    )
-    danger = opts.get("danger")
-    info: dict[str, Any] = {"bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N,
-                            "outflow": outflow, "outflow_fraction": outflow / deposited,
-                            "ranks": lay.nranks, "outside": sorted(merged.values(), key=lambda
-                                                                   o: (o["axis"], o["side"]))}
-    if opts.get("running_cost") is not None:
-        info["cost"] = cost
-    if danger is not None:
-        info["danger_trajectories"] = offenders
-        info["danger_starts"] = [X0[:, i].tolist() for i, _ in offenders]
-    return DensityResult(
-        density=total, method="kde", total_mass=measured, expected_mass=supply.total / kappa,
-        captured_fraction=float(kappa * deposited / supply.total), n_samples=N * (M + 1),
-        timings={"total": time.perf_counter() - t0}, info=info, mass_check=check,
-        n_danger_trajectories=n_danger if danger is not None else None,
-    )
+    return sorted(merged.values(), key=lambda o: (o["axis"], o["side"]))
 
 
 # ---------------------------------------------------------------------- Algorithm 1

@@ -32,8 +32,8 @@ Methods (``LinearSolverSettings.method``):
     ``||L D~^{-1} U - (that product restricted to the pattern)||``, the ILU(0) error
     matrix (Saad 2003, sec. 10.3).
     With ``preconditioner="mg"`` BiCGSTAB is right-preconditioned by one cycle of an
-    aggregation (geometric) multigrid (:class:`_Multigrid`): level ``l + 1`` pairs the
-    nodes of level ``l`` along every axis with at least 6 nodes (semicoarsening of the
+    aggregation (geometric) multigrid (:mod:`densafe.hjb.multigrid`): level ``l + 1`` pairs
+    the nodes of level ``l`` along every axis with at least 6 nodes (semicoarsening of the
     short axes), its matrix is the Galerkin product ``P^T A P`` with the piecewise-constant
     ``P``, which for the upwind operator is the upwind operator of the coarse grid with the
     face-averaged drift, again a (2n+1)-point M-matrix (so the same stencil kernels, ILU(0)
@@ -69,9 +69,9 @@ multigrid (``"mg"`` only)      ~``0.3 (S + ILU)``     coarse levels (<= 1/2 of t
 In all, about 152 B/node of tables [4-D] held while the solve runs, plus the Krylov
 vectors. The upwind system of policy iteration is held instead in the compact form of
 :mod:`densafe.hjb.compact` (``8 n + 32`` B/node [64], no slot table; the same matrix, the
-same ILU(0), the same iterations), which implements :class:`SplitILU` directly; this
-module's slot table serves every other matrix (the adjoint's transpose, coarse multigrid
-levels, any :class:`StencilSystem` given by a user).
+same ILU(0), the same iterations), which implements :class:`SplitILU` directly; the slot
+table of :mod:`densafe.hjb.stencil` serves every other matrix (the adjoint's transpose,
+coarse multigrid levels, any :class:`StencilSystem` given by a user).
 
 **Periodic axes.** On a periodic axis the neighbours across the seam are not at the fixed
 slot offsets. Those couplings (only on the boundary faces of periodic axes) are held as a
@@ -101,20 +101,27 @@ methods, SIAM J. Sci. Stat. Comput. 2 (1981) 1-4.
 
 from __future__ import annotations
 
-import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numba
 import numpy as np
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
-from densafe.hjb.operator import UpwindStencil, seam_index
+from densafe.hjb.multigrid import _Multigrid
+from densafe.hjb.stencil import (
+    ORDERINGS,
+    PRECONDITIONERS,
+    SplitILU,
+    StencilSystem,
+    _dot,
+    _matvec,
+    _reflect_vector,
+    _seam_add,
+)
 
 __all__ = [
     "SplitILU",
@@ -122,17 +129,14 @@ __all__ = [
     "LinearSolverSettings",
     "LinearSolveInfo",
     "StencilSystem",
+    "multigrid",
     "solve_linear",
 ]
 
 Array = NDArray[np.float64]
 
 METHODS = ("bicgstab", "direct")
-PRECONDITIONERS = ("ilu0", "jacobi", "mg")
 CYCLES = ("V", "W")
-ORDERINGS = ("auto", "natural")
-_FILL_SAMPLES = 40000  # rows sampled by the reflection estimate
-_FM = {"contract"}  # fastmath: allow fused multiply-add only (no reassociation)
 
 
 @dataclass(frozen=True)
@@ -271,286 +275,21 @@ class LinearSolverError(SolverFailure):
         )
 
 
-# ---------------------------------------------------------------------------- kernels
-@numba.njit(cache=True)
-def _matvec(S, offs, x, out):  # type: ignore[no-untyped-def]
-    N, K = S.shape
-    for i in range(N):
-        s = 0.0
-        for a in range(K):
-            j = i + offs[a]
-            if 0 <= j < N:  # out-of-range slots carry a zero coefficient
-                s += S[i, a] * x[j]
-        out[i] = s
-    return out
+def multigrid(system: StencilSystem, settings: LinearSolverSettings) -> _Multigrid:
+    """The multigrid hierarchy of ``system`` for ``settings`` (built once per system and
+    settings, kept on the system; :meth:`StencilSystem.nbytes` counts it)."""
+    key = (settings.ordering, settings.mg_cycle, settings.mg_presmooth,
+           settings.mg_postsmooth, settings.mg_coarsest)
+    mg = system._mg.get(key)
+    if not isinstance(mg, _Multigrid):
+        mg = _Multigrid(system, ordering=settings.ordering, cycle=settings.mg_cycle,
+                        pre=settings.mg_presmooth, post=settings.mg_postsmooth,
+                        coarsest=settings.mg_coarsest)
+        system._mg = {key: mg}
+    return mg
 
 
-@numba.njit(cache=True)
-def _residual(S, offs, x, b, out):  # type: ignore[no-untyped-def]
-    N, K = S.shape
-    for i in range(N):
-        s = b[i]
-        for a in range(K):
-            j = i + offs[a]
-            if 0 <= j < N:
-                s -= S[i, a] * x[j]
-        out[i] = s
-    return out
-
-
-@numba.njit(cache=True)
-def _ilu0_tables(S, perm, cols, offs, nd):  # type: ignore[no-untyped-def]
-    """Unit-triangular ILU(0) factors of a (2n+1)-point stencil, in one sweep.
-
-    For such a stencil the fill of ILU(0) never lands inside the pattern except on the
-    diagonal, so L and U keep A's off-diagonals and only the pivots ``D~`` change:
-    ``D~_i = a_ii - sum_{lower k} a_ik a_ki / D~_k``. Returns ``Lh = D~^{-1} L`` and
-    ``Uh = D~^{-1} U`` as ``(N, n)`` tables (column ``a`` pairs with stride ``s_a``,
-    ``s_0 > ... > s_{n-1}``), ``c = diag(A) / D~ - 2`` and ``1 / D~`` (the pivots
-    themselves are not kept: ``D~ = 1 / dinv`` where needed). Returns
-    ``(dinv, c, Lh, Uh)``.
-
-    Row ``i`` of the reordered system is row ``perm[i]`` of ``S`` with its slots
-    permuted by ``cols`` (an axis reflection; see :func:`_reflection_maps`).
-    """
-    N, K = S.shape
-    dinv = np.empty(N)
-    c = np.empty(N)
-    Lh = np.empty((N, nd))
-    Uh = np.empty((N, nd))
-    for i in range(N):
-        pi = perm[i]
-        acc = 0.0
-        for a in range(nd):
-            lower = S[pi, cols[a]]
-            Lh[i, a] = lower
-            Uh[i, a] = S[pi, cols[K - 1 - a]]
-            if lower != 0.0:
-                k = i + offs[a]
-                acc += lower * Uh[k, a]  # a_ik a_ki / D~_k: row k is already scaled
-        diag = S[pi, nd]
-        d = diag - acc
-        di = 1.0 / d
-        dinv[i] = di
-        c[i] = diag * di - 2.0
-        for a in range(nd):
-            Lh[i, a] *= di
-            Uh[i, a] *= di
-    return dinv, c, Lh, Uh
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _unit_lower(Lh, st, z, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Lh)^{-1} z``: forward sweep; the stride-1 term is the only carried chain."""
-    N, nd = Lh.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N):
-        s = z[i]
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * y[j]
-        prev = s - Lh[i, last] * prev  # Lh[i, last] == 0 at a line's start
-        y[i] = prev
-    return y
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _unit_upper(Uh, st, z, y):  # type: ignore[no-untyped-def]
-    """``y = (I + Uh)^{-1} z``: backward sweep."""
-    N, nd = Uh.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N - 1, -1, -1):
-        s = z[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * y[j]
-        prev = s - Uh[i, last] * prev
-        y[i] = prev
-    return y
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _unit_upper_times(Uh, st, x, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Uh) x``: the transformed unknown of a warm start."""
-    N, nd = Uh.shape
-    for i in range(N):
-        s = x[i]
-        for a in range(nd):
-            j = i + st[a]
-            if j < N:
-                s += Uh[i, a] * x[j]
-        out[i] = s
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _eisenstat(Lh, Uh, st, c, v, t, y, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` in two sweeps (Eisenstat's trick).
-
-    With ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c)``, ``c = diag(A)/D~ - 2``, and
-    ``t = (I + Uh)^{-1} v`` the product is ``t + (I + Lh)^{-1} (v + c t)``. Returns
-    ``(out, rhat . out)`` with ``rhat`` passed as ``y[:0]``-free argument ``t`` is reused.
-    Interior rows skip the bounds tests; the stride-1 neighbour is kept in a register.
-    """
-    N, nd = Lh.shape
-    last = nd - 1
-    s0 = st[0]
-    lo = N - s0 if N > s0 else 0
-    prev = 0.0
-    for i in range(N - 1, lo - 1, -1):
-        s = v[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * t[j]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    for i in range(lo - 1, -1, -1):
-        s = v[i]
-        for a in range(last):
-            s -= Uh[i, a] * t[i + st[a]]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    m = s0 if s0 < N else N
-    prev = 0.0
-    for i in range(m):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * y[j]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    for i in range(m, N):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        for a in range(last):
-            s -= Lh[i, a] * y[i - st[a]]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _eisenstat_seam(Lh, Uh, st, c, wr, wc, wv, v, t, y, out):  # type: ignore[no-untyped-def]
-    """:func:`_eisenstat` for a matrix with seam couplings ``W`` (periodic axes).
-
-    ``D~^{-1} A = (I + Lh) + (I + Uh) + diag(c) + D~^{-1} W``, so with
-    ``t = (I + Uh)^{-1} v`` the product is ``t + (I + Lh)^{-1} (v + c t + D~^{-1} W t)``.
-    ``(wr, wc, wv)`` is ``D~^{-1} W`` in COO form, sorted by row: the forward sweep picks
-    up row ``i``'s seam terms when it reaches ``i`` (all of ``t`` is known by then).
-    """
-    N, nd = Lh.shape
-    last = nd - 1
-    s0 = st[0]
-    lo = N - s0 if N > s0 else 0
-    prev = 0.0
-    for i in range(N - 1, lo - 1, -1):
-        s = v[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * t[j]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    for i in range(lo - 1, -1, -1):
-        s = v[i]
-        for a in range(last):
-            s -= Uh[i, a] * t[i + st[a]]
-        prev = s - Uh[i, last] * prev
-        t[i] = prev
-    ne = wr.shape[0]
-    e = 0
-    m = s0 if s0 < N else N
-    prev = 0.0
-    for i in range(m):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        while e < ne and wr[e] == i:
-            s += wv[e] * t[wc[e]]
-            e += 1
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * y[j]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    for i in range(m, N):
-        ti = t[i]
-        s = v[i] + c[i] * ti
-        while e < ne and wr[e] == i:
-            s += wv[e] * t[wc[e]]
-            e += 1
-        for a in range(last):
-            s -= Lh[i, a] * y[i - st[a]]
-        prev = s - Lh[i, last] * prev
-        y[i] = prev
-        out[i] = ti + prev
-    return out
-
-
-@numba.njit(cache=True)
-def _seam_add(rows, cols, vals, x, out, sign):  # type: ignore[no-untyped-def]
-    """``out[rows] += sign * vals * x[cols]`` (the seam part of a product; rows may repeat)."""
-    for e in range(rows.shape[0]):
-        out[rows[e]] += sign * vals[e] * x[cols[e]]
-    return out
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _true_norm2(Lh, st, dinv, r):  # type: ignore[no-untyped-def]
-    """``||D~ (I + Lh) r||^2``: the true residual of the split system's residual ``r``."""
-    N, nd = Lh.shape
-    acc = 0.0
-    for i in range(N):
-        s = r[i]
-        for a in range(nd):
-            j = i - st[a]
-            if j >= 0:
-                s += Lh[i, a] * r[j]
-        s /= dinv[i]
-        acc += s * s
-    return acc
-
-
-@numba.njit(cache=True)
-def _fill_weights(S, offs, step):  # type: ignore[no-untyped-def]
-    """``W[a, c]``: sampled weight of the ILU(0) fill made by slot ``a`` of a row and slot
-    ``c`` of that neighbour's row (diagonals in place of pivots)."""
-    N, K = S.shape
-    n = (K - 1) // 2
-    W = np.zeros((K, K))
-    for i in range(0, N, step):
-        di = S[i, n]
-        for a in range(K):
-            la = S[i, a]
-            if a == n or la == 0.0:
-                continue
-            k = i + offs[a]
-            w = la / (S[k, n] * di)
-            for cc in range(K):
-                if cc != n and cc != K - 1 - a:
-                    W[a, cc] += w * S[k, cc]
-    return W
-
-
-@numba.njit(cache=True)
-def _dot(a, b):  # type: ignore[no-untyped-def]
-    # a plain loop: BLAS threads that spin between calls starve a busy 2-core machine
-    s = 0.0
-    for i in range(a.shape[0]):
-        s += a[i] * b[i]
-    return s
-
-
+# ------------------------------------------------------------ BiCGSTAB vector kernels
 @numba.njit(cache=True)
 def _p_update(p, r, v, beta, omega):  # type: ignore[no-untyped-def]
     for i in range(p.shape[0]):
@@ -597,744 +336,6 @@ def _xr_update(x, r, rhat, alpha, p, omega, s, t):  # type: ignore[no-untyped-de
 def _axpy(x, alpha, p):  # type: ignore[no-untyped-def]
     for i in range(x.shape[0]):
         x[i] += alpha * p[i]
-
-
-# --------------------------------------------------------------------- the system
-def _offsets(shape: tuple[int, ...]) -> NDArray[np.int64]:
-    strides = []
-    s = 1
-    for n in reversed(shape):
-        strides.append(s)
-        s *= n
-    st = np.asarray(list(reversed(strides)), dtype=np.int64)
-    return np.concatenate([-st, [0], st[::-1]]).astype(np.int64)
-
-
-def _reflection_maps(
-    shape: tuple[int, ...], flips: tuple[bool, ...]
-) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Node and slot maps of the node order with the axes ``flips`` reversed.
-
-    Node ``i`` of the new order is node ``perm[i]`` of the old; reversing axis k also
-    swaps its backward and forward slots (columns ``k`` and ``2n - k``): new slot ``a`` is
-    old slot ``cols[a]``.
-    """
-    n = len(shape)
-    K = 2 * n + 1
-    cols = np.arange(K, dtype=np.int64)
-    for k in range(n):
-        if flips[k]:
-            cols[k], cols[K - 1 - k] = K - 1 - k, k
-    sl = tuple(slice(None, None, -1) if f else slice(None) for f in flips)
-    perm = np.ascontiguousarray(
-        np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape)[sl].ravel()
-    )
-    return perm, cols
-
-
-def _reflect_vector(v: Array, shape: tuple[int, ...], flips: tuple[bool, ...]) -> Array:
-    """``v`` in the reflected node order (an involution: also maps it back)."""
-    if not any(flips):
-        return v
-    sl = tuple(slice(None, None, -1) if f else slice(None) for f in flips)
-    return np.ascontiguousarray(v.reshape(shape)[sl].ravel())
-
-
-def _choose_reflection(S: Array, offs: NDArray[np.int64], n: int) -> tuple[bool, ...]:
-    """The axis reflection with the least estimated ILU(0) dropped fill (module docstring).
-
-    All ``2^n`` reflections are scored (a sum over a ``(2n+1)^2`` table each). Reflecting
-    every axis reverses the whole order, which turns the LU into a UL factorization: the
-    fill then runs through different intermediate nodes, so the estimate is *not*
-    symmetric under it (measured: 4% fewer iterations in total over 33 test systems than
-    scoring half the set, 21 -> 20 on the Segway). Ties keep the earlier candidate, the
-    natural order first.
-    """
-    step = max(1, S.shape[0] // _FILL_SAMPLES)
-    return _reflection_score(_fill_weights(S, offs, step), n)
-
-
-def _reflection_score(W: Array, n: int) -> tuple[bool, ...]:
-    """The reflection minimising the dropped-fill estimate of the weights ``W``
-    (:func:`_fill_weights`), ties to the earlier candidate (natural order first)."""
-    K = 2 * n + 1
-    best: tuple[bool, ...] = (False,) * n
-    best_score = np.inf
-    for flips in itertools.product((False, True), repeat=n):
-        lower = np.zeros(K, dtype=bool)
-        for k in range(n):
-            lower[K - 1 - k if flips[k] else k] = True
-        upper = ~lower
-        upper[n] = False
-        score = float(W[np.ix_(lower, upper)].sum())
-        if score < best_score * (1 - 1e-12):
-            best, best_score = flips, score
-    return best
-
-
-@dataclass
-class _ILU0:
-    """ILU(0) of the system in a reflected node order, in unit-triangular form.
-
-    ``seam_rows, seam_cols, seam_vals`` hold ``D~^{-1} W`` in the reflected order (COO,
-    sorted by row); all empty without periodic axes.
-    """
-
-    flips: tuple[bool, ...]
-    strides: NDArray[np.int64]
-    dinv: Array
-    c: Array
-    Lh: Array
-    Uh: Array
-    seam_rows: NDArray[np.int64]
-    seam_cols: NDArray[np.int64]
-    seam_vals: Array
-
-    @property
-    def broke_down(self) -> bool:
-        """A non-positive or non-finite pivot: not the ILU(0) of an M-matrix."""
-        return not (bool(np.all(self.dinv > 0)) and bool(np.all(np.isfinite(self.dinv))))
-
-
-class SplitILU(Protocol):
-    """ILU(0) ``M = (D~ + L) D~^{-1} (D~ + U)`` of a system in a reflected node order, as
-    Eisenstat's trick uses it. Every vector is in that order (``flips``).
-
-    Implemented by the slot-table factors here (:class:`_TableILU`) and by those of the
-    compact upwind system (:class:`densafe.hjb.compact.UpwindSystem`).
-    """
-
-    flips: tuple[bool, ...]
-
-    def lower(self, b: Array, out: Array) -> Array:
-        """``out = (I + Lh)^{-1} D~^{-1} b``: the transformed right-hand side."""
-
-    def upper(self, y: Array, out: Array) -> Array:
-        """``out = (I + Uh)^{-1} y``: back to the unknown."""
-
-    def upper_times(self, x: Array, out: Array) -> Array:
-        """``out = (I + Uh) x``: a warm start, transformed."""
-
-    def apply(self, v: Array, out: Array) -> Array:
-        """``out = (I + Lh)^{-1} D~^{-1} A (I + Uh)^{-1} v`` (two sweeps)."""
-
-    def true_norm2(self, r: Array) -> float:
-        """``||D~ (I + Lh) r||^2``: the squared true residual of a transformed residual."""
-
-
-class _TableILU:
-    """:class:`SplitILU` of the slot-table factors :class:`_ILU0`."""
-
-    def __init__(self, ilu: _ILU0) -> None:
-        self.ilu = ilu
-        self.flips = ilu.flips
-        n = ilu.dinv.shape[0]
-        self._t = np.empty(n)
-        self._y = np.empty(n)
-
-    def lower(self, b: Array, out: Array) -> Array:
-        r: Array = _unit_lower(self.ilu.Lh, self.ilu.strides, b * self.ilu.dinv, out)
-        return r
-
-    def upper(self, y: Array, out: Array) -> Array:
-        r: Array = _unit_upper(self.ilu.Uh, self.ilu.strides, y, out)
-        return r
-
-    def upper_times(self, x: Array, out: Array) -> Array:
-        r: Array = _unit_upper_times(self.ilu.Uh, self.ilu.strides, x, out)
-        return r
-
-    def apply(self, v: Array, out: Array) -> Array:
-        f = self.ilu
-        if f.seam_rows.size:
-            r: Array = _eisenstat_seam(f.Lh, f.Uh, f.strides, f.c, f.seam_rows, f.seam_cols,
-                                       f.seam_vals, v, self._t, self._y, out)
-        else:
-            r = _eisenstat(f.Lh, f.Uh, f.strides, f.c, v, self._t, self._y, out)
-        return r
-
-    def true_norm2(self, r: Array) -> float:
-        return float(_true_norm2(self.ilu.Lh, self.ilu.strides, self.ilu.dinv, r))
-
-
-class StencilSystem:
-    """The matrix ``kappa I - A_u`` in stencil form, with its preconditioner.
-
-    Parameters
-    ----------
-    S : ndarray, shape (N, 2n+1)
-        Slot table: ``S[i, a]`` is the coefficient of row ``i``'s neighbour in slot ``a``
-        (:class:`densafe.hjb.operator.UpwindStencil`): in range at flat offset
-        ``offsets[a]``, or across the seam of a periodic axis. It must be zero in a slot
-        whose neighbour lies past a bounded edge.
-    shape : tuple of int
-        The grid shape (``prod(shape) == N``).
-    periodic : sequence of bool, optional
-        Which axes wrap around (default: none), as ``Grid.periodic``.
-
-    Attributes
-    ----------
-    S : ndarray, shape (N, 2n+1)
-        The in-range part: seam slots are zero here.
-    seam_rows, seam_slots, seam_cols : ndarray of int64, shape (E,)
-    seam_vals : ndarray, shape (E,)
-        The seam couplings ``W`` (COO, sorted by row then column): entry
-        ``(seam_rows[e], seam_cols[e])`` is ``seam_vals[e]``, from slot ``seam_slots[e]``.
-    diagonal : ndarray, shape (N,)
-    """
-
-    def __init__(
-        self, S: Array, shape: tuple[int, ...], periodic: tuple[bool, ...] | None = None
-    ) -> None:
-        shape_t = tuple(int(k) for k in shape)
-        n = len(shape_t)
-        per = (False,) * n if periodic is None else tuple(bool(p) for p in periodic)
-        if len(per) != n:
-            raise InvalidInput(f"`periodic` must have {n} entries (one per axis), got {periodic!r}")
-        S = np.asarray(S, dtype=float)
-        N = int(np.prod(shape_t, dtype=np.int64))
-        if S.shape != (N, 2 * n + 1):
-            raise InvalidInput(
-                f"`S` must have shape (prod(shape), 2n+1) = {(N, 2 * n + 1)}, got {S.shape}"
-            )
-        if not np.all(np.isfinite(S)):
-            raise InvalidInput("`S` must be finite")
-        St = S.reshape(shape_t + (2 * n + 1,))
-        for k in range(n):
-            if not per[k] and (np.any(np.take(St[..., k], 0, axis=k))
-                               or np.any(np.take(St[..., 2 * n - k], -1, axis=k))):
-                raise InvalidInput(
-                    f"`S` must be zero in the slots past the edge of bounded axis {k}"
-                )
-        rows, slots, cols = seam_index(shape_t, per)
-        if rows.size:
-            S = np.array(S, copy=True)
-            vals = S[rows, slots]
-            S[rows, slots] = 0.0
-        else:
-            vals = np.zeros(0)
-        self._init(S, shape_t, per, rows, slots, cols, vals)
-
-    def _init(
-        self,
-        S: Array | None,
-        shape: tuple[int, ...],
-        periodic: tuple[bool, ...],
-        rows: NDArray[np.int64],
-        slots: NDArray[np.int64],
-        cols: NDArray[np.int64],
-        vals: Array,
-    ) -> None:
-        self._S: Array | None = None if S is None else np.ascontiguousarray(S, dtype=float)
-        self.shape = shape
-        self.nd = len(shape)
-        self.periodic = periodic
-        self.offsets = _offsets(shape)
-        self.seam_rows = np.ascontiguousarray(rows, dtype=np.int64)
-        self.seam_slots = np.ascontiguousarray(slots, dtype=np.int64)
-        self.seam_cols = np.ascontiguousarray(cols, dtype=np.int64)
-        self.seam_vals = np.ascontiguousarray(vals, dtype=float)
-        self._ilu: dict[str, _ILU0] = {}
-        self._mg: dict[tuple[str, str, int, int, int], _Multigrid] = {}
-        self._diagonal: Array | None = None
-
-    @classmethod
-    def _from_parts(
-        cls,
-        S: Array,
-        shape: tuple[int, ...],
-        periodic: tuple[bool, ...],
-        rows: NDArray[np.int64],
-        slots: NDArray[np.int64],
-        cols: NDArray[np.int64],
-        vals: Array,
-    ) -> StencilSystem:
-        """No checks: ``S`` is already the in-range table and ``(rows, ...)`` the seam."""
-        obj = cls.__new__(cls)
-        obj._init(S, shape, periodic, rows, slots, cols, vals)
-        return obj
-
-    @classmethod
-    def from_drift(cls, stencil: UpwindStencil, drift: Array, kappa: float) -> StencilSystem:
-        """``kappa I - A_u`` for the closed-loop ``drift`` (n, *grid.shape) on ``stencil``.
-
-        Built by :meth:`UpwindStencil.system_values`, the same builder as
-        :func:`densafe.hjb.operator.system_matrix`, so ``to_csr()`` equals that matrix.
-        """
-        g = stencil.grid
-        S = stencil.system_values(drift, kappa)
-        rows, slots, cols = stencil.seam
-        if rows.size:
-            vals = S[rows, slots]
-            S[rows, slots] = 0.0
-        else:
-            vals = np.zeros(0)
-        return cls._from_parts(S, g.shape, g.periodic, rows, slots, cols, vals)
-
-    @property
-    def S(self) -> Array:
-        """``(N, 2n+1)`` the in-range slot table (seam slots zero)."""
-        assert self._S is not None
-        return self._S
-
-    @property
-    def size(self) -> int:
-        return int(self.S.shape[0])
-
-    @property
-    def diagonal(self) -> Array:
-        """``(N,)`` the diagonal (a contiguous copy, made on first use: Jacobi only)."""
-        if self._diagonal is None:
-            self._diagonal = np.ascontiguousarray(self.S[:, self.nd])
-        return self._diagonal
-
-    @property
-    def has_seam(self) -> bool:
-        """Whether there are seam couplings (some axis is periodic)."""
-        return self.seam_rows.size > 0
-
-    def nbytes(self) -> dict[str, int]:
-        """Bytes held per table: the stencil, its diagonal, the seam list and every
-        preconditioner built so far (ILU(0) factors, multigrid hierarchies)."""
-        out = {"S": self.S.nbytes,
-               "diagonal": 0 if self._diagonal is None else self._diagonal.nbytes,
-               "seam": sum(a.nbytes for a in (self.seam_rows, self.seam_slots,
-                                              self.seam_cols, self.seam_vals))}
-        for key, ilu in self._ilu.items():
-            for name in ("dinv", "c", "Lh", "Uh", "seam_rows", "seam_cols", "seam_vals"):
-                out[f"ilu0[{key}].{name}"] = getattr(ilu, name).nbytes
-        for mg in self._mg.values():
-            out["multigrid"] = mg.nbytes
-        return out
-
-    def table(self) -> Array:
-        """The full slot table ``(N, 2n+1)``, seam coefficients in their slots (a copy)."""
-        T = self.S.copy()
-        T[self.seam_rows, self.seam_slots] = self.seam_vals
-        return T
-
-    def matvec(self, x: Array) -> Array:
-        """``M @ x`` for ``x`` of shape (N,)."""
-        x = np.ascontiguousarray(x, dtype=float)
-        out = _matvec(self.S, self.offsets, x, np.empty_like(x))
-        if self.has_seam:
-            _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, 1.0)
-        result: Array = out
-        return result
-
-    def residual(self, x: Array, b: Array) -> Array:
-        """``b - M @ x``."""
-        x = np.ascontiguousarray(x, dtype=float)
-        out = _residual(self.S, self.offsets, x, np.ascontiguousarray(b, dtype=float),
-                        np.empty_like(x))
-        if self.has_seam:
-            _seam_add(self.seam_rows, self.seam_cols, self.seam_vals, x, out, -1.0)
-        result: Array = out
-        return result
-
-    def residual_norm(self, x: Array, b: Array) -> float:
-        """``||b - M @ x||`` (2-norm)."""
-        r = self.residual(x, b)
-        return float(np.sqrt(_dot(r, r)))
-
-    def to_csr(self) -> sp.csr_matrix:
-        """The matrix in CSR form (seam entries included; zero off-diagonals dropped)."""
-        return _stencil_to_csr(self.S, self.offsets, self.seam_rows, self.seam_cols,
-                               self.seam_vals)
-
-    def transpose(self) -> StencilSystem:
-        """The transposed system, again in stencil form (the discrete adjoint's matrix).
-
-        Entry ``(i, i + o_a)`` is ``S[i, a]``; in the transpose it sits in row ``i + o_a`` at
-        the mirror offset ``-o_a``. A seam entry ``(i, j)`` of slot ``a`` becomes the seam
-        entry ``(j, i)`` of the mirror slot.
-        """
-        N, K = self.S.shape
-        T = np.zeros_like(self.S)
-        for a in range(K):
-            off = int(self.offsets[a])
-            b = K - 1 - a
-            if off >= 0:
-                T[off:, b] = self.S[: N - off, a]
-            else:
-                T[: N + off, b] = self.S[-off:, a]
-        rows, cols, slots = self.seam_cols, self.seam_rows, K - 1 - self.seam_slots
-        order = np.lexsort((cols, rows))
-        return StencilSystem._from_parts(T, self.shape, self.periodic, rows[order],
-                                         slots[order], cols[order], self.seam_vals[order])
-
-    # ---------------------------------------------------------------- preconditioners
-    def multigrid(self, settings: LinearSolverSettings) -> _Multigrid:
-        """The multigrid hierarchy for ``settings`` (built once per system and settings)."""
-        key = (settings.ordering, settings.mg_cycle, settings.mg_presmooth,
-               settings.mg_postsmooth, settings.mg_coarsest)
-        mg = self._mg.get(key)
-        if mg is None:
-            mg = _Multigrid(self, ordering=settings.ordering, cycle=settings.mg_cycle,
-                            pre=settings.mg_presmooth, post=settings.mg_postsmooth,
-                            coarsest=settings.mg_coarsest)
-            self._mg = {key: mg}
-        return mg
-
-    def setup(self, preconditioner: str, ordering: str = "auto") -> None:
-        """Build (once) the preconditioner; ``ordering`` as in :class:`LinearSolverSettings`.
-
-        ``"jacobi"`` needs no set-up. Unknown names raise ``ValueError``.
-        """
-        if preconditioner not in PRECONDITIONERS:
-            raise InvalidInput(
-                f"`preconditioner` must be one of {PRECONDITIONERS}, got {preconditioner!r}"
-            )
-        if ordering not in ORDERINGS:
-            raise InvalidInput(f"`ordering` must be one of {ORDERINGS}, got {ordering!r}")
-        if preconditioner not in ("ilu0", "mg") or ordering in self._ilu:
-            return
-        n = self.nd
-        if ordering == "auto":
-            flips = _choose_reflection(self.S, self.offsets, n)
-        else:
-            flips = (False,) * n
-        perm, cols = _reflection_maps(self.shape, flips)
-        dinv, c, Lh, Uh = _ilu0_tables(self.S, perm, cols, self.offsets, n)
-        strides = np.ascontiguousarray(self.offsets[n + 1 :][::-1])  # s_0 > ... > s_{n-1}
-        # the seam part in the reflected order (perm is an involution: old -> new too),
-        # scaled by the pivots: D~^{-1} W
-        wr = perm[self.seam_rows]
-        wc = perm[self.seam_cols]
-        order = np.lexsort((wc, wr))
-        wr, wc = np.ascontiguousarray(wr[order]), np.ascontiguousarray(wc[order])
-        wv = np.ascontiguousarray(self.seam_vals[order] * dinv[wr])
-        self._ilu[ordering] = _ILU0(flips, strides, dinv, c, Lh, Uh, wr, wc, wv)
-
-    def split_ilu(self, ordering: str = "auto") -> SplitILU | None:
-        """ILU(0) in ``ordering``, ready for Eisenstat's trick (built once); ``None`` when
-        it broke down (a non-positive pivot: not an M-matrix)."""
-        self.setup("ilu0", ordering)
-        ilu = self._ilu[ordering]
-        return None if ilu.broke_down else _TableILU(ilu)
-
-
-def _stencil_to_csr(
-    S: Array,
-    offs: NDArray[np.int64],
-    seam_rows: NDArray[np.int64],
-    seam_cols: NDArray[np.int64],
-    seam_vals: Array,
-) -> sp.csr_matrix:
-    N, K = S.shape
-    rows = np.repeat(np.arange(N), K).reshape(N, K)
-    cols = rows + offs[None, :]
-    keep = (S != 0.0) | (offs[None, :] == 0)
-    sk = seam_vals != 0.0
-    r = np.concatenate([rows[keep], seam_rows[sk]])
-    c = np.concatenate([cols[keep], seam_cols[sk]])
-    v = np.concatenate([S[keep], seam_vals[sk]])
-    M = sp.csr_matrix((v, (r, c)), shape=(N, N))
-    M.sort_indices()
-    return M
-
-
-# ------------------------------------------------------------------- multigrid
-@numba.njit(cache=True)
-def _galerkin(S, shape, fac, wr, wc, ws, wv, cshape, Sc):  # type: ignore[no-untyped-def]
-    """``Sc = P^T A P`` for the piecewise-constant prolongation of 2-node (or 1-node)
-    aggregates per axis (``fac[k]`` 2 or 1), written as a coarse slot table.
-
-    A fine coupling along axis k either stays inside its aggregate (it goes to the coarse
-    diagonal) or joins neighbouring aggregates along axis k (it goes to the same slot of
-    the coarse table), so the coarse matrix is again a (2n+1)-point stencil; seam
-    couplings ``(wr, wc, ws, wv)`` go to the coarse seam slot of the same axis.
-    ``Sc`` must be zero on entry; its seam slots receive the seam coefficients.
-    """
-    N, K = S.shape
-    n = (K - 1) // 2
-    cstr = np.ones(n, dtype=np.int64)
-    fstr = np.ones(n, dtype=np.int64)
-    for k in range(n - 2, -1, -1):
-        cstr[k] = cstr[k + 1] * cshape[k + 1]
-        fstr[k] = fstr[k + 1] * shape[k + 1]
-    idx = np.zeros(n, dtype=np.int64)
-    for i in range(N):
-        J = 0
-        for k in range(n):
-            J += (idx[k] // fac[k]) * cstr[k]
-        Sc[J, n] += S[i, n]
-        for a in range(K):
-            if a == n:
-                continue
-            v = S[i, a]
-            if v == 0.0:
-                continue
-            if a < n:
-                k = a
-                nb = idx[k] - 1
-            else:
-                k = K - 1 - a
-                nb = idx[k] + 1
-            if nb // fac[k] == idx[k] // fac[k]:
-                Sc[J, n] += v
-            else:
-                Sc[J, a] += v
-        k = n - 1
-        while k >= 0:
-            idx[k] += 1
-            if idx[k] < shape[k]:
-                break
-            idx[k] = 0
-            k -= 1
-    for e in range(wr.shape[0]):
-        r = wr[e]
-        c = wc[e]
-        J = 0
-        Jc = 0
-        for k in range(n):
-            ik = (r // fstr[k]) % shape[k]
-            jk = (c // fstr[k]) % shape[k]
-            J += (ik // fac[k]) * cstr[k]
-            Jc += (jk // fac[k]) * cstr[k]
-        if J == Jc:
-            Sc[J, n] += wv[e]
-        else:
-            Sc[J, ws[e]] += wv[e]
-    return Sc
-
-
-@numba.njit(cache=True)
-def _line_parent(line, shape, fac, cstr):  # type: ignore[no-untyped-def]
-    """Flat coarse index of the aggregate holding node 0 of grid line ``line`` (the lines
-    run along the last axis, numbered in C order)."""
-    n = shape.shape[0]
-    J = 0
-    rem = line
-    for k in range(n - 2, -1, -1):
-        ik = rem % shape[k]
-        rem //= shape[k]
-        J += (ik // fac[k]) * cstr[k]
-    return J
-
-
-@numba.njit(cache=True)
-def _coarse_strides(cshape):  # type: ignore[no-untyped-def]
-    n = cshape.shape[0]
-    cstr = np.ones(n, dtype=np.int64)
-    for k in range(n - 2, -1, -1):
-        cstr[k] = cstr[k + 1] * cshape[k + 1]
-    return cstr
-
-
-@numba.njit(cache=True)
-def _restrict(r, shape, fac, cshape, rc):  # type: ignore[no-untyped-def]
-    """``rc = P^T r``: sum over each aggregate."""
-    cstr = _coarse_strides(cshape)
-    n = shape.shape[0]
-    m = shape[n - 1]
-    sh = 1 if fac[n - 1] == 2 else 0
-    rc[:] = 0.0
-    for line in range(r.shape[0] // m):
-        J0 = _line_parent(line, shape, fac, cstr)
-        base = line * m
-        for q in range(m):
-            rc[J0 + (q >> sh)] += r[base + q]
-    return rc
-
-
-@numba.njit(cache=True)
-def _residual_restrict(S, offs, x, b, shape, fac, cshape, rc):  # type: ignore[no-untyped-def]
-    """``rc = P^T (b - S x)`` in one pass (the in-range part; seams added by the caller)."""
-    N, K = S.shape
-    cstr = _coarse_strides(cshape)
-    n = shape.shape[0]
-    m = shape[n - 1]
-    sh = 1 if fac[n - 1] == 2 else 0
-    rc[:] = 0.0
-    for line in range(N // m):
-        J0 = _line_parent(line, shape, fac, cstr)
-        base = line * m
-        for q in range(m):
-            i = base + q
-            s = b[i]
-            for a in range(K):
-                j = i + offs[a]
-                if 0 <= j < N:
-                    s -= S[i, a] * x[j]
-            rc[J0 + (q >> sh)] += s
-    return rc
-
-
-@numba.njit(cache=True)
-def _seam_restrict(rows, cols, vals, x, shape, fac, cshape, rc):  # type: ignore[no-untyped-def]
-    """``rc -= P^T (W x)`` for the seam couplings ``W``."""
-    n = shape.shape[0]
-    cstr = _coarse_strides(cshape)
-    fstr = _coarse_strides(shape)
-    for e in range(rows.shape[0]):
-        r = rows[e]
-        J = 0
-        for k in range(n):
-            J += (((r // fstr[k]) % shape[k]) // fac[k]) * cstr[k]
-        rc[J] -= vals[e] * x[cols[e]]
-    return rc
-
-
-@numba.njit(cache=True)
-def _prolong_add(ec, shape, fac, cshape, x):  # type: ignore[no-untyped-def]
-    """``x += P ec``: each node takes its aggregate's value."""
-    cstr = _coarse_strides(cshape)
-    n = shape.shape[0]
-    m = shape[n - 1]
-    sh = 1 if fac[n - 1] == 2 else 0
-    for line in range(x.shape[0] // m):
-        J0 = _line_parent(line, shape, fac, cstr)
-        base = line * m
-        for q in range(m):
-            x[base + q] += ec[J0 + (q >> sh)]
-    return x
-
-
-@numba.njit(cache=True, fastmath=_FM)
-def _ilu_solve(Lh, Uh, st, dinv, r, out):  # type: ignore[no-untyped-def]
-    """``out = (I + Uh)^{-1} (I + Lh)^{-1} D~^{-1} r``: one ILU(0) solve (in place allowed)."""
-    N, nd = Lh.shape
-    last = nd - 1
-    prev = 0.0
-    for i in range(N):
-        s = r[i] * dinv[i]
-        for a in range(last):
-            j = i - st[a]
-            if j >= 0:
-                s -= Lh[i, a] * out[j]
-        prev = s - Lh[i, last] * prev
-        out[i] = prev
-    prev = 0.0
-    for i in range(N - 1, -1, -1):
-        s = out[i]
-        for a in range(last):
-            j = i + st[a]
-            if j < N:
-                s -= Uh[i, a] * out[j]
-        prev = s - Uh[i, last] * prev
-        out[i] = prev
-    return out
-
-
-def _coarsening(shape: tuple[int, ...], periodic: tuple[bool, ...],
-                min_nodes: int) -> tuple[int, ...]:
-    """Per axis 2 (pair the nodes) or 1 (keep): an axis is coarsened while it has at least
-    ``2 * min_nodes`` nodes (semicoarsening of the short axes)."""
-    return tuple(2 if nk >= 2 * min_nodes else 1 for nk in shape)
-
-
-class _Multigrid:
-    """Aggregation (geometric) multigrid of a stencil system, used as a preconditioner.
-
-    Level ``l + 1`` is the grid of 2-node aggregates of level ``l`` along every axis with
-    at least ``2 * min_nodes`` nodes; its matrix is the Galerkin product ``P^T A P`` with
-    the piecewise-constant prolongation ``P``, which for the upwind operator is the upwind
-    operator of the coarse grid with the face-averaged drift (a nonsingular M-matrix
-    again: off-diagonals ``<= 0``, row sums ``2^d kappa``). Each level is smoothed by its
-    own ILU(0) (in the reflection its fill estimate chooses); the coarsest is solved by
-    SuperLU. One :meth:`apply` is one V-cycle (W with ``cycle="W"``) from a zero guess, a
-    fixed linear operator, so BiCGSTAB can be preconditioned by it.
-    """
-
-    def __init__(self, system: StencilSystem, *, ordering: str, cycle: str, pre: int,
-                 post: int, coarsest: int, min_nodes: int = 3) -> None:
-        self.cycle = cycle
-        self.pre = pre
-        self.post = post
-        self.levels: list[StencilSystem] = [system]
-        self.facs: list[NDArray[np.int64]] = []
-        self.ilus: list[_ILU0] = []
-        sysl = system
-        while sysl.size > coarsest:
-            fac = _coarsening(sysl.shape, sysl.periodic, min_nodes)
-            if all(f == 1 for f in fac):
-                break
-            cshape = tuple(-(-nk // f) for nk, f in zip(sysl.shape, fac, strict=True))
-            K = 2 * sysl.nd + 1
-            Sc = np.zeros((int(np.prod(cshape)), K))
-            _galerkin(sysl.S, np.asarray(sysl.shape, dtype=np.int64),
-                      np.asarray(fac, dtype=np.int64), sysl.seam_rows, sysl.seam_cols,
-                      sysl.seam_slots, sysl.seam_vals, np.asarray(cshape, dtype=np.int64), Sc)
-            rows, slots, cols = seam_index(cshape, sysl.periodic)
-            if rows.size:
-                vals = Sc[rows, slots]
-                Sc[rows, slots] = 0.0
-            else:
-                vals = np.zeros(0)
-            self.facs.append(np.asarray(fac, dtype=np.int64))
-            sysl = StencilSystem._from_parts(Sc, cshape, sysl.periodic, rows, slots, cols, vals)
-            self.levels.append(sysl)
-        for lev in self.levels[:-1]:
-            lev.setup("ilu0", ordering)
-            self.ilus.append(lev._ilu[ordering])
-        self.lu = spla.splu(self.levels[-1].to_csr().tocsc())
-        self._work = [(np.empty(lev.size), np.empty(lev.size)) for lev in self.levels]
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes held by the hierarchy beyond the fine system's own table."""
-        tot = 0
-        for lev in self.levels[1:]:
-            tot += lev.S.nbytes
-        for ilu in self.ilus[1:]:
-            tot += sum(a.nbytes for a in (ilu.dinv, ilu.c, ilu.Lh, ilu.Uh))
-        for a, b in self._work:
-            tot += a.nbytes + b.nbytes
-        return tot
-
-    def _smooth(self, lv: int, b: Array, x: Array, sweeps: int, zero: bool) -> None:
-        """``sweeps`` ILU(0) steps ``x += M^{-1} (b - A x)`` (``x = M^{-1} b`` first when
-        ``zero``: the guess is 0)."""
-        lev, ilu = self.levels[lv], self.ilus[lv]
-        r, z = self._work[lv]
-        for s in range(sweeps):
-            if zero and s == 0:
-                r[:] = b
-            else:
-                _residual(lev.S, lev.offsets, x, b, r)
-                if lev.has_seam:
-                    _seam_add(lev.seam_rows, lev.seam_cols, lev.seam_vals, x, r, -1.0)
-            rp = _reflect_vector(r, lev.shape, ilu.flips)
-            _ilu_solve(ilu.Lh, ilu.Uh, ilu.strides, ilu.dinv, rp, z)
-            zz = _reflect_vector(z, lev.shape, ilu.flips)
-            if zero and s == 0:
-                x[:] = zz
-            else:
-                x += zz
-
-    def _solve(self, lv: int, b: Array) -> Array:
-        if lv == len(self.levels) - 1:
-            return np.asarray(self.lu.solve(b))
-        lev = self.levels[lv]
-        x = np.zeros_like(b)
-        zero = True
-        if self.pre:
-            self._smooth(lv, b, x, self.pre, True)
-            zero = False
-        nxt = self.levels[lv + 1]
-        shp = np.asarray(lev.shape, dtype=np.int64)
-        cshp = np.asarray(nxt.shape, dtype=np.int64)
-        fac = self.facs[lv]
-        for _ in range(2 if self.cycle == "W" and lv + 2 < len(self.levels) else 1):
-            rc = np.empty(nxt.size)
-            if zero:
-                _restrict(b, shp, fac, cshp, rc)
-            else:
-                _residual_restrict(lev.S, lev.offsets, x, b, shp, fac, cshp, rc)
-                if lev.has_seam:
-                    _seam_restrict(lev.seam_rows, lev.seam_cols, lev.seam_vals, x, shp, fac,
-                                   cshp, rc)
-            ec = self._solve(lv + 1, rc)
-            _prolong_add(ec, shp, fac, cshp, x)
-            zero = False
-        if self.post:
-            self._smooth(lv, b, x, self.post, False)
-        return x
-
-    def apply(self, b: Array, out: Array) -> Array:
-        out[:] = self._solve(0, b)
-        return out
 
 
 # ---------------------------------------------------------------------- the solvers
@@ -1443,7 +444,7 @@ def solve_linear(
             t2 = time.perf_counter()
             return x0.copy(), info(method, 0, res0, t1 - t0, t2 - t1, [res0])
     if pre == "mg":
-        mg = system.multigrid(st)
+        mg = multigrid(system, st)
         t1 = time.perf_counter()
         x, its, hist, true = _solve_right(system, mg.apply, b, x0, tol, st.maxiter,
                                           st.divtol, method)
@@ -1656,30 +657,75 @@ def _bicgstab(
     hist = [float(np.sqrt(rr)) / bnorm]
     if not np.isfinite(hist[0]):
         raise LinearSolverError(name, its_before, hist[0], "non-finite initial residual")
-    limit = divtol * max(1.0, hist[0])
-    ratio = 1.0
-    if true_norm is not None:
-        tn = true_norm(r)
-        ratio = tn / max(hist[-1], 1e-300)
-
-    def check(res: float, it: int) -> None:
-        if not res <= limit:  # also catches nan
-            why = "non-finite residual" if not np.isfinite(res) else (
-                f"diverged: residual above divtol = {divtol:g} times its start")
-            raise LinearSolverError(name, its_before + it, res, why)
-
-    def done(vec: Array, cheap: float) -> bool:
-        nonlocal ratio
-        if true_norm is None:
-            return cheap <= rtol
-        if ratio * cheap > 2.0 * rtol:
-            return False
-        tn = true_norm(vec)
-        ratio = tn / max(cheap, 1e-300)
-        return tn <= rtol
-
-    if done(r, hist[-1]) or maxiter <= 0:
+    stop = _Stopping(rtol, true_norm, divtol * max(1.0, hist[0]), divtol, name, its_before)
+    stop.start(r, hist[-1])
+    if stop.done(r, hist[-1]) or maxiter <= 0:
         return x, 0, hist
+    its = _iterate(op, b, x, r, v, rr, bnorm, maxiter, hist, stop)
+    return x, its, hist
+
+
+class _Stopping:
+    """The stopping and divergence tests of one :func:`_bicgstab` run.
+
+    ``done`` tests the cheap (recurrence) relative residual against ``rtol``, or, with a
+    ``true_norm``, the true one, evaluated only where the ratio of the two norms last seen
+    predicts convergence. ``check`` raises :class:`LinearSolverError` on a non-finite
+    residual or one above ``limit``.
+    """
+
+    def __init__(self, rtol: float, true_norm: Callable[[Array], float] | None,
+                 limit: float, divtol: float, name: str, its_before: int) -> None:
+        self.rtol = rtol
+        self.true_norm = true_norm
+        self.limit = limit
+        self.divtol = divtol
+        self.name = name
+        self.its_before = its_before
+        self.ratio = 1.0
+
+    def start(self, r: Array, cheap: float) -> None:
+        """The first ratio of the true to the cheap norm, at the initial residual."""
+        if self.true_norm is not None:
+            tn = self.true_norm(r)
+            self.ratio = tn / max(cheap, 1e-300)
+
+    def check(self, res: float, it: int) -> None:
+        if not res <= self.limit:  # also catches nan
+            why = "non-finite residual" if not np.isfinite(res) else (
+                f"diverged: residual above divtol = {self.divtol:g} times its start")
+            raise LinearSolverError(self.name, self.its_before + it, res, why)
+
+    def done(self, vec: Array, cheap: float) -> bool:
+        if self.true_norm is None:
+            return cheap <= self.rtol
+        if self.ratio * cheap > 2.0 * self.rtol:
+            return False
+        tn = self.true_norm(vec)
+        self.ratio = tn / max(cheap, 1e-300)
+        return tn <= self.rtol
+
+    def overflow(self, it: int, res: float) -> LinearSolverError:
+        return LinearSolverError(self.name, self.its_before + it, res,
+                                 "non-finite inner product (overflow)")
+
+
+def _iterate(
+    op: Callable[[Array, Array], Array],
+    b: Array,
+    x: Array,
+    r: Array,
+    v: Array,
+    rr: float,
+    bnorm: float,
+    maxiter: int,
+    hist: list[float],
+    stop: _Stopping,
+) -> int:
+    """The BiCGSTAB iterations of :func:`_bicgstab` from the residual ``r = b - op(x)``
+    (``rr = r . r``, ``v`` zero): updates ``x`` in place, appends to ``hist``, returns the
+    iteration count. A breakdown (``rho = 0``, or ``omega = 0``: ``t`` orthogonal to
+    ``s``) restarts from the current iterate."""
     rhat = r.copy()
     rho_new = rr
     rho = alpha = omega = 1.0
@@ -1694,7 +740,7 @@ def _bicgstab(
             np.subtract(b, op(x, v), out=r)
             rhat[:] = r
             rho_new = _dot(rhat, r)
-            check(float(np.sqrt(rho_new)) / bnorm, its)
+            stop.check(float(np.sqrt(rho_new)) / bnorm, its)
             p[:] = 0.0
             v[:] = 0.0
             rho = alpha = omega = 1.0
@@ -1706,30 +752,28 @@ def _bicgstab(
         op(p, v)
         rv = _dot(rhat, v)
         if not np.isfinite(rv):
-            raise LinearSolverError(name, its_before + its, hist[-1],
-                                    "non-finite inner product (overflow)")
+            raise stop.overflow(its, hist[-1])
         if rv == 0.0:
             rho_new = 0.0
             continue
         alpha = rho / rv
         ss = _s_update(s, r, alpha, v)
         snorm = float(np.sqrt(ss)) / bnorm
-        check(snorm, its)
-        if done(s, snorm):
+        stop.check(snorm, its)
+        if stop.done(s, snorm):
             _axpy(x, alpha, p)
             hist.append(snorm)
             break
         op(s, tv)
         tt, ts = _dot2(tv, s)
         if not (np.isfinite(tt) and np.isfinite(ts)):
-            raise LinearSolverError(name, its_before + its, snorm,
-                                    "non-finite inner product (overflow)")
+            raise stop.overflow(its, snorm)
         omega = ts / tt if tt > 0 else 0.0
         rr, rho_new = _xr_update(x, r, rhat, alpha, p, omega, s, tv)
         hist.append(float(np.sqrt(rr)) / bnorm)
-        check(hist[-1], its)
-        if done(r, hist[-1]):
+        stop.check(hist[-1], its)
+        if stop.done(r, hist[-1]):
             break
         if omega == 0.0:  # breakdown (t orthogonal to s): restart, as for rho = 0
             rho_new = 0.0
-    return x, its, hist
+    return its
