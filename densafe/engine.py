@@ -24,6 +24,7 @@ from densafe.density.rollout import closed_loop, horizon_steps, rollout
 from densafe.errors import InvalidInput
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings, solve_hjb
+from densafe.integrators import rk4_step
 from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
 from densafe.supply import as_generator
@@ -346,11 +347,7 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
         for _ in range(steps):
             if alive.size == 0:
                 break
-            k1 = closed(x)
-            k2 = closed(x + 0.5 * dt * k1)
-            k3 = closed(x + 0.5 * dt * k2)
-            k4 = closed(x + dt * k3)
-            x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            x = rk4_step(closed, x, dt)
             if grid.any_periodic:
                 x = grid.wrap(x)
             keep = clean(x)

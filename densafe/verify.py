@@ -505,7 +505,6 @@ def _mc_kernel(use_grid: bool, *args: Any) -> None:
 
 
 # ---------------------------------------------------------------------- vectorized engine
-_rk4_step = rk4_step  # densafe.integrators
 
 
 def _wrap(x: Array, grid: Grid | None) -> Array:
@@ -594,7 +593,7 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
         cost[idx] += w * np.asarray(problem.cost(xa, ua), dtype=float).reshape(-1) * dt
         w *= decay
         with np.errstate(all="ignore"):
-            xn = _rk4_step(f, xa, dt)
+            xn = rk4_step(f, xa, dt)
         fin = np.all(np.isfinite(xn), axis=0)
         if not fin.all():
             dead = idx[~fin]
@@ -938,7 +937,7 @@ def trajectories(
     ts, xs, us = [0.0], [x.copy()], [pol(x)]
     for k in range(1, n_steps + 1):
         with np.errstate(all="ignore"):
-            x = _rk4_step(f, x, dt)
+            x = rk4_step(f, x, dt)
         x = np.where(np.isfinite(x), x, np.nan)
         x[:, ~np.all(np.isfinite(x), axis=0)] = np.nan
         x = _wrap(x, grid)

@@ -15,9 +15,9 @@ from densafe import ControlAffine, Grid, QuadraticCost
 from densafe.hjb import HJBSettings, probe_affine_quadratic, solve_hjb
 from densafe.hjb.improve import (
     AffineQuadraticModel,
-    _refine,
-    _search,
     input_lattice,
+    refine_inputs,
+    search_inputs,
     upwind_hamiltonian,
 )
 from densafe.hjb.operator import forward_backward_differences
@@ -208,8 +208,8 @@ def test_refined_search_matches_brute_force():
         return upwind_hamiltonian(_cubic_cost(x, v), _sin_dynamics(x, v), Dp, Dm)
 
     # the search path of solve_hjb (lattice, then golden-section refinement) on this H
-    u_lat = _search(H, grid.shape, input_lattice(lo, hi, n_c), None)
-    u = _refine(H, u_lat, lo, hi, span / (n_c - 1), tol * span, 1)
+    u_lat = search_inputs(H, grid.shape, input_lattice(lo, hi, n_c), None)
+    u = refine_inputs(H, u_lat, lo, hi, span / (n_c - 1), tol * span, 1)
 
     fine = np.linspace(lo[0], hi[0], 28001)
     h_brute = np.min([H(np.full((1,) + grid.shape, v)) for v in fine], axis=0)
@@ -243,8 +243,8 @@ def test_refined_search_two_inputs_matches_brute_force():
     def H(v):
         return upwind_hamiltonian(C(x, v), F(x, v), Dp, Dm)
 
-    u0 = _search(H, grid.shape, input_lattice(lo, hi, 11), None)
-    u = _refine(H, u0, lo, hi, span / 10, tol * span, 2)
+    u0 = search_inputs(H, grid.shape, input_lattice(lo, hi, 11), None)
+    u = refine_inputs(H, u0, lo, hi, span / 10, tol * span, 2)
 
     a1, a2 = np.linspace(lo[0], hi[0], 1201), np.linspace(lo[1], hi[1], 901)
     h1 = np.min([H(np.stack([np.full(grid.shape, p), np.zeros(grid.shape)])) for p in a1], 0)

@@ -58,12 +58,12 @@ from densafe.hjb.improve import (
     AffineQuadraticModel,
     CompactModel,
     GridWalk,
-    _refine,
-    _search,
     hamiltonian_from_value,
     improve_compact,
     input_lattice,
     probe_affine_quadratic,
+    refine_inputs,
+    search_inputs,
 )
 from densafe.hjb.solver import HJBSettings, HJBSolution
 from densafe.problem import ControlAffine, QuadraticCost, SafeControlProblem, as_input_box
@@ -573,10 +573,10 @@ class _Search(_Improver):
 
     def improve(self, V: Array, current: Array | None) -> Array:
         H = hamiltonian_from_value(self.x, self.dynamics, self.cost, V, self.walk)
-        u = _search(H, self.x.shape[1:], self.candidates, current)
+        u = search_inputs(H, self.x.shape[1:], self.candidates, current)
         if self.tol is None:
             return u
-        return _refine(H, u, self.lo, self.hi, self.step, self.tol,
+        return refine_inputs(H, u, self.lo, self.hi, self.step, self.tol,
                        1 if self.lo.size == 1 else 2)
 
 

@@ -226,7 +226,6 @@ def closed_loop(
     return ClosedLoop(dynamics, policy, parts)
 
 
-_rk4 = rk4_step  # the integrators (densafe.integrators), by name
 _METHODS = {"rk4": rk4_step, "euler": euler_step}
 
 
@@ -585,7 +584,7 @@ class _Stepper:
         np.multiply(k3, h, out=tmp)
         tmp += x
         k4 = f(tmp)
-        acc *= 2.0  # the same operations, in the same order, as _rk4
+        acc *= 2.0  # the same operations, in the same order, as rk4_step
         acc += k1
         acc += k4
         acc *= h / 6.0

@@ -38,7 +38,6 @@ from densafe.density.kde import (
 from densafe.density.result import DensityError, DensityResult, MassCheck
 from densafe.density.rollout import (
     _check_callables,
-    _rk4,
     _Stepper,
     closed_loop,
     horizon_steps,
@@ -48,6 +47,7 @@ from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil, system_matrix
+from densafe.integrators import rk4_step
 from densafe.resources import check_memory, check_steps
 from densafe.signals import check_interrupt
 from densafe.supply import Supply, as_generator
@@ -998,7 +998,7 @@ def _forward_box_mass(
             wj = h * math.exp(-kappa * j * h) * (0.5 if j in (0, steps) else 1.0)
             Y += wj * inside
             if j < steps:
-                x = _rk4(f, x, h)
+                x = rk4_step(f, x, h)
     mean = float(supply.total * Y.mean())
     se = float(supply.total * Y.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
     return mean, se

@@ -18,9 +18,9 @@ Three ways to minimize it, from the most to the least structure:
   :class:`~densafe.problem.QuadraticCost` pair gives this form directly
   (:meth:`AffineQuadraticModel.from_typed`); for plain callables
   :func:`probe_affine_quadratic` recovers it by evaluating ``F`` and ``C`` at a few inputs.
-- **Lattice search** (``_search`` on :func:`hamiltonian_from_value`) over a finite set of
+- **Lattice search** (:func:`search_inputs` on :func:`hamiltonian_from_value`) over a finite set of
   inputs.
-- **Refinement** (``_refine``) of a lattice minimizer by vectorized golden-section
+- **Refinement** (:func:`refine_inputs`) of a lattice minimizer by vectorized golden-section
   search per input axis, inside the neighbouring lattice cells.
 
 Every path compares its result with the present policy on the true ``H`` (or takes the
@@ -59,6 +59,8 @@ __all__ = [
     "improve_model",
     "input_lattice",
     "probe_affine_quadratic",
+    "refine_inputs",
+    "search_inputs",
     "upwind_hamiltonian",
 ]
 
@@ -658,8 +660,8 @@ def input_lattice(u_lo: Array, u_hi: Array, n: int) -> Array:
     return np.stack([g.ravel() for g in mesh], axis=1)
 
 
-def _search(H: Callable[[Array], Array], batch: tuple[int, ...], candidates: Array,
-            current: Array | None) -> Array:
+def search_inputs(H: Callable[[Array], Array], batch: tuple[int, ...], candidates: Array,
+                  current: Array | None) -> Array:
     """Minimize ``H`` over the inputs ``candidates`` (c, m), node by node on ``batch``;
     ``current`` (m, *batch), when given, is tried first and kept on ties, so the step never
     increases ``H`` over the present policy. The lattice inputs are made one at a time."""
@@ -676,8 +678,8 @@ def _search(H: Callable[[Array], Array], batch: tuple[int, ...], candidates: Arr
     return best
 
 
-def _refine(H: Callable[[Array], Array], start: Array, u_lo: Array, u_hi: Array, step: Array,
-            tol: Array, sweeps: int) -> Array:
+def refine_inputs(H: Callable[[Array], Array], start: Array, u_lo: Array, u_hi: Array,
+                  step: Array, tol: Array, sweeps: int) -> Array:
     """Refine inputs by golden-section search per input axis, never increasing ``H``.
 
     Axis by axis (``sweeps`` passes over the axes), ``H`` is minimized over

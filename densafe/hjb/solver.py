@@ -72,12 +72,12 @@ from densafe.hjb.improve import (
     AffineQuadraticModel,
     CompactModel,
     GridWalk,
-    _refine,
-    _search,
     hamiltonian_from_value,
     improve_compact,
     input_lattice,
     probe_affine_quadratic,
+    refine_inputs,
+    search_inputs,
 )
 from densafe.hjb.linsolve import (
     LinearSolveInfo,
@@ -607,11 +607,11 @@ class _SearchImprover(_Improver):
     def improve(self, V: Array, current: Array | None) -> Array:
         x = self.grid.points()
         H = hamiltonian_from_value(x, self.dynamics, self.cost, V, self.walk)
-        u = _search(H, self.grid.shape, self.candidates, current)
+        u = search_inputs(H, self.grid.shape, self.candidates, current)
         if self.tol is None:
             return u
         m = self.lo.size
-        return _refine(H, u, self.lo, self.hi, self.step, self.tol, 1 if m == 1 else 2)
+        return refine_inputs(H, u, self.lo, self.hi, self.step, self.tol, 1 if m == 1 else 2)
 
 
 class _KnownImprover(_Improver):

@@ -108,12 +108,12 @@ def test_improvement_step_is_the_serial_one_bit_for_bit(name, improvement):
         AffineQuadraticModel,
         CompactModel,
         GridWalk,
-        _refine,
-        _search,
         hamiltonian_from_value,
         improve_compact,
         input_lattice,
         probe_affine_quadratic,
+        refine_inputs,
+        search_inputs,
     )
 
     prob, grid = PROBLEMS[name]()
@@ -134,8 +134,8 @@ def test_improvement_step_is_the_serial_one_bit_for_bit(name, improvement):
     else:
         H = hamiltonian_from_value(x, prob.dynamics, prob.cost, V, walk)
         tol = 0.01 * float(np.min(grid.spacing / (grid.hi - grid.lo)))
-        u = _search(H, grid.shape, input_lattice(lo, hi, st.n_candidates), None)
-        ref = _refine(H, u, lo, hi, (hi - lo) / (st.n_candidates - 1), tol * (hi - lo),
+        u = search_inputs(H, grid.shape, input_lattice(lo, hi, st.n_candidates), None)
+        ref = refine_inputs(H, u, lo, hi, (hi - lo) / (st.n_candidates - 1), tol * (hi - lo),
                       1 if lo.size == 1 else 2)
     np.testing.assert_array_equal(pi.improve(lay.local(V), None), lay.local(ref, 1))
     # with the present policy as a candidate (m > 1 and the search use it)
@@ -145,8 +145,8 @@ def test_improvement_step_is_the_serial_one_bit_for_bit(name, improvement):
     if pi.improver.name.endswith("exact"):
         ref = improve_compact(CompactModel.of(model), V, walk, lo, hi, cur)
     else:
-        u = _search(H, grid.shape, input_lattice(lo, hi, st.n_candidates), cur)
-        ref = _refine(H, u, lo, hi, (hi - lo) / (st.n_candidates - 1), tol * (hi - lo),
+        u = search_inputs(H, grid.shape, input_lattice(lo, hi, st.n_candidates), cur)
+        ref = refine_inputs(H, u, lo, hi, (hi - lo) / (st.n_candidates - 1), tol * (hi - lo),
                       1 if lo.size == 1 else 2)
     np.testing.assert_array_equal(pi.improve(lay.local(V), lay.local(cur, 1)),
                                   lay.local(ref, 1))
