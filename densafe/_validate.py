@@ -18,10 +18,14 @@ from __future__ import annotations
 
 import math
 import numbers
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from densafe.errors import InvalidArgumentType, InvalidInput
 
-__all__ = ["number", "positive", "nonneg_int", "positive_int"]
+__all__ = ["number", "positive", "nonneg_int", "positive_int", "policy_array"]
 
 
 def number(name: str, value: object) -> float:
@@ -62,3 +66,15 @@ def positive_int(name: str, value: object) -> int:
     if v <= 0:
         raise InvalidInput(f"`{name}` must be a positive integer, got {value!r}")
     return v
+
+
+def policy_array(name: str, value: Any, shape: tuple[int, ...],
+                 m: int) -> NDArray[np.float64]:
+    """``value`` as a float policy field of shape ``(m, *shape)`` (a field of ``shape`` is
+    taken as one input); raises InvalidInput naming ``name`` and both shapes otherwise."""
+    u = np.asarray(value, dtype=float)
+    if u.ndim == len(shape):
+        u = u[None]
+    if u.shape != (m,) + tuple(shape):
+        raise InvalidInput(f"`{name}` must have shape {(m,) + tuple(shape)}, got {u.shape}")
+    return u

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from densafe._validate import policy_array
 from densafe.engine import Engine
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid
@@ -878,12 +879,7 @@ def solve_hjb_petsc(
         raise InvalidInput(f"`initial_value` must be finite with shape {grid.shape}")
     u0 = None
     if initial_policy is not None:
-        u0 = np.asarray(initial_policy, dtype=float)
-        if u0.ndim == grid.ndim:
-            u0 = u0[None]
-        if u0.shape != (m,) + grid.shape:
-            raise InvalidInput(f"`initial_policy` must have shape {(m,) + grid.shape}, "
-                             f"got {u0.shape}")
+        u0 = policy_array("initial_policy", initial_policy, grid.shape, m)
     lay = GridLayout(grid, comm)
     pi = PolicyIteration(lay, dynamics=dynamics, cost=cost, kappa=kappa, u_lo=lo, u_hi=hi,
                          settings=settings, ksp=ksp)

@@ -64,7 +64,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from densafe._validate import positive
+from densafe._validate import policy_array, positive
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid
 from densafe.hjb.compact import UpwindSystem
@@ -385,13 +385,7 @@ def _check_known(grid: Grid, known: ArrayLike | None, known_policy: ArrayLike | 
                            f"{mask.dtype} {mask.shape}")
     if known_policy is None:
         raise InvalidInput("`known` needs `known_policy`, the policy at its nodes")
-    m = lo.size
-    pol = np.asarray(known_policy, dtype=float)
-    if pol.ndim == grid.ndim:
-        pol = pol[None]
-    if pol.shape != (m,) + grid.shape:
-        raise InvalidInput(f"`known_policy` must have shape {(m,) + grid.shape}, got "
-                           f"{pol.shape}")
+    pol = policy_array("known_policy", known_policy, grid.shape, lo.size)
     vals = pol[:, mask]
     if not np.all(np.isfinite(vals)):
         raise InvalidInput("`known_policy` must be finite at the `known` nodes")
@@ -827,13 +821,7 @@ def _check_inputs(
         raise InvalidInput(f"`initial_value` must be finite with shape {grid.shape}")
     u_init = None
     if initial_policy is not None:
-        u_init = np.asarray(initial_policy, dtype=float)
-        if u_init.ndim == grid.ndim:
-            u_init = u_init[None]
-        if u_init.shape != (m,) + grid.shape:
-            raise InvalidInput(
-                f"`initial_policy` must have shape {(m,) + grid.shape}, got {u_init.shape}"
-            )
+        u_init = policy_array("initial_policy", initial_policy, grid.shape, m)
     probe = np.broadcast_to(np.clip(0.0, lo, hi).reshape((m,) + (1,) * grid.ndim),
                             (m,) + grid.shape)
     for sl in _slabs(grid, _pointwise(dynamics, cost)):
