@@ -32,7 +32,8 @@ __all__ = ["euler_step", "rk4_stage", "rk4_step", "rk4_update"]
 Array = NDArray[np.float64]
 
 
-def rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
+def rk4_step(f: Callable[[Array], Array], x: Array, h: float,
+             k1: Array | None = None) -> Array:
     """One classical RK4 step of ``dx/dt = f(x)``.
 
     Parameters
@@ -43,6 +44,10 @@ def rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
         The states (one column each).
     h : float
         The step.
+    k1 : ndarray, shape (n, N), optional
+        The first stage, when the caller has it (e.g. a slope with the input held from
+        an earlier sample, as the robustness sweeps' delayed controller applies); default
+        ``f(x)``.
 
     Returns
     -------
@@ -56,7 +61,8 @@ def rk4_step(f: Callable[[Array], Array], x: Array, h: float) -> Array:
     >>> bool(abs(x[0, 0] - np.exp(-0.1)) < 1e-6)
     True
     """
-    k1 = f(x)
+    if k1 is None:
+        k1 = f(x)
     k2 = f(x + (0.5 * h) * k1)
     k3 = f(x + (0.5 * h) * k2)
     k4 = f(x + h * k3)

@@ -63,6 +63,7 @@ from densafe.baselines import (
 )
 from densafe.errors import InvalidInput, ScenarioError
 from densafe.grid import Grid
+from densafe.integrators import rk4_step
 from densafe.problem import ControlAffine, SafeControlProblem
 from densafe.verify import RunSummary, _Judge, _outside, _steps, _summarize, _wrap, clopper_pearson
 
@@ -376,20 +377,14 @@ class _Loop:
             per_stage: bool) -> Array:
         """One RK4 step; ``per_stage``: the controller is evaluated at every stage."""
         with np.errstate(all="ignore"):
+            k1 = self.plant(x, u_app)
             if per_stage:
-                k1 = self.plant(x, u_app)
-                xs = x + (0.5 * dt) * k1
-                k2 = self.plant(xs, self.applied(self.command(xs), nu))
-                xs = x + (0.5 * dt) * k2
-                k3 = self.plant(xs, self.applied(self.command(xs), nu))
-                xs = x + dt * k3
-                k4 = self.plant(xs, self.applied(self.command(xs), nu))
+                def f(z: Array) -> Array:
+                    return self.plant(z, self.applied(self.command(z), nu))
             else:
-                k1 = self.plant(x, u_app)
-                k2 = self.plant(x + (0.5 * dt) * k1, u_app)
-                k3 = self.plant(x + (0.5 * dt) * k2, u_app)
-                k4 = self.plant(x + dt * k3, u_app)
-            xn: Array = x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+                def f(z: Array) -> Array:
+                    return self.plant(z, u_app)
+            xn: Array = rk4_step(f, x, dt, k1)
         return xn
 
 
