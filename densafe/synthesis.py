@@ -217,6 +217,22 @@ class SynthesisSettings:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def of(cls, settings: SynthesisSettings | None = None,
+           **overrides: Any) -> SynthesisSettings:
+        """``settings`` (default: the defaults) with ``overrides`` by field name, as
+        :func:`synthesize` takes them; an unknown name raises TypeError naming it."""
+        st = settings or cls()
+        if not isinstance(st, SynthesisSettings):
+            raise InvalidArgumentType(
+                f"`settings` must be a SynthesisSettings, got {type(st).__name__}")
+        names = {f.name for f in dataclasses.fields(SynthesisSettings)}
+        for key in overrides:
+            if key not in names:
+                raise InvalidArgumentType(
+                    f"synthesize() got an unexpected keyword argument {key!r}")
+        return dataclasses.replace(st, **overrides) if overrides else st
+
 
 # --------------------------------------------------------------------------- result
 @dataclass
@@ -680,15 +696,7 @@ def _check_density_options(method: str, opts: Mapping[str, Any]) -> None:
 def _settings(
     settings: SynthesisSettings | None, overrides: Mapping[str, Any]
 ) -> SynthesisSettings:
-    st = settings or SynthesisSettings()
-    if not isinstance(st, SynthesisSettings):
-        raise InvalidArgumentType(
-            f"`settings` must be a SynthesisSettings, got {type(st).__name__}")
-    names = {f.name for f in dataclasses.fields(SynthesisSettings)}
-    for key in overrides:
-        if key not in names:
-            raise InvalidArgumentType(f"synthesize() got an unexpected keyword argument {key!r}")
-    return dataclasses.replace(st, **overrides) if overrides else st
+    return SynthesisSettings.of(settings, **overrides)
 
 
 def _ascent(st: SynthesisSettings, state: LoopState, viol: Array, fraction: float,

@@ -1283,9 +1283,9 @@ def synthesize_petsc(
     -------
     SynthesisResult
     """
-    from densafe.synthesis import _settings, synthesize
+    from densafe.synthesis import SynthesisSettings, synthesize
 
-    st = _settings(settings, overrides)
+    st = SynthesisSettings.of(settings, **overrides)
     if not isinstance(problem, SafeControlProblem):
         raise InvalidArgumentType(
             f"`problem` must be a SafeControlProblem, got {type(problem).__name__}")
