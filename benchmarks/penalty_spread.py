@@ -37,13 +37,8 @@ def _bandwidth(sc, grid) -> np.ndarray:  # type: ignore[no-untyped-def]
     return cells * np.asarray(grid.spacing, float)
 
 
-def far_share(spec: str, run_dir: str, overrides: list[str]) -> dict[str, float]:
-    """The far nodes of one run and the shares of them where u* (and the free optimum) = u0."""
-    sc = load_scenario(spec, overrides)
-    prob, grid = sc.problem(), sc.grid()
-    if getattr(prob.cost, "reference", None) is None:
-        raise SystemExit(f"{spec}: the cost has no reference u0 to compare with")
-    pol = load_policy(f"{run_dir}/result.npz")
+def far_nodes(sc, prob, grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    """``(far, danger, h)``: the far mask (flat), the danger nodes and the bandwidths."""
     pts = grid.points().reshape(grid.ndim, -1)  # (n, N)
     danger = np.asarray(prob.danger(pts), bool).reshape(grid.shape)
     h = _bandwidth(sc, grid)
@@ -77,6 +72,20 @@ def far_share(spec: str, run_dir: str, overrides: list[str]) -> dict[str, float]
         if per.any():
             idx[per] %= np.asarray(grid.shape)[per, None]
         far &= inside & ~near[tuple(idx)]
+    return far, danger, h
+
+
+def far_share(spec: str, run_dir: str, overrides: list[str]) -> dict[str, float]:
+    """The far nodes of one run and the shares of them where u* (and the free optimum) = u0."""
+    sc = load_scenario(spec, overrides)
+    prob, grid = sc.problem(), sc.grid()
+    if getattr(prob.cost, "reference", None) is None:
+        raise SystemExit(f"{spec}: the cost has no reference u0 to compare with")
+    pol = load_policy(f"{run_dir}/result.npz")
+    pts = grid.points().reshape(grid.ndim, -1)  # (n, N)
+    lo, hi = np.asarray(prob.u_lo, float), np.asarray(prob.u_hi, float)
+    u0 = prob.cost.reference
+    far, danger, h = far_nodes(sc, prob, grid)
     ref = np.clip(np.asarray(u0(pts), float).reshape(len(lo), -1), lo[:, None], hi[:, None])
     free = solve_hjb(grid, dynamics=prob.dynamics, cost=prob.cost, kappa=prob.kappa,
                      u_lo=prob.u_lo, u_hi=prob.u_hi)
