@@ -268,8 +268,9 @@ class _Chain:
     def inputs(self, x: Array, a: Array) -> Array:
         if self.ref is None:
             return a
-        return np.clip(np.asarray(self.ref(x), dtype=float).reshape(a.shape) + a,
-                       self.lo, self.hi)
+        u: Array = np.clip(np.asarray(self.ref(x), dtype=float).reshape(a.shape) + a,
+                           self.lo, self.hi)
+        return u
 
     def _field(self, x: Array, a: Array) -> tuple[Array, Array]:
         u = self.inputs(x, a)
