@@ -411,6 +411,7 @@ def solve_hjb_sl(
     rtol: float = 1e-10,
     initial_action: ArrayLike | None = None,
     callback: Callable[[int, Array, Array], None] | None = None,
+    evaluate_only: bool = False,
 ) -> SLSolution:
     """Policy iteration on the semi-Lagrangian chain of the discounted problem (module doc).
 
@@ -454,10 +455,16 @@ def solve_hjb_sl(
         Start (default 0: u0's own loop in deviation mode, ``clip(0)`` otherwise).
     callback : callable, optional
         ``callback(iteration, value, policy)`` after each evaluation.
+    evaluate_only : bool
+        Evaluate ``initial_action`` and return it, without improving it (``converged``
+        then says whether the evaluation met ``rtol``); the chain and its dual are those
+        of that policy.
 
     Returns
     -------
     SLSolution
+        ``value`` is always the value of the returned ``policy`` (after ``max_iter``
+        without convergence, the last evaluated one).
     """
     t_start = time.perf_counter()
     if not (isinstance(kappa, (int, float)) and math.isfinite(kappa) and kappa > 0):
@@ -538,6 +545,11 @@ def solve_hjb_sl(
         vmax.append(float(V.max()))
         if callback is not None:
             callback(it, V.reshape(grid.shape), chain.inputs(X, a).reshape((m,) + grid.shape))
+        if evaluate_only:
+            converged = res <= rtol * (1 + 1e-9) or solver == "direct"
+            message = "evaluation only (no improvement)" + (
+                "" if converged else f"; the evaluation missed rtol ({res:.2e})")
+            break
         t0 = time.perf_counter()
         a_new = _improve(chain, V, a, alo, ahi, span, n_candidates, refine_tol)
         tim["improvement"] += time.perf_counter() - t0
@@ -549,7 +561,8 @@ def solve_hjb_sl(
                        f"after {it} evaluations" if converged else
                        f"the policy is stable but the last evaluation missed rtol ({res:.2e})")
             break
-        a = a_new
+        if it < max_iter:  # at max_iter keep the evaluated policy: V is its value
+            a = a_new
     assert V is not None
     run, penv, y, path = chain.run(a, keep=True)
     P = interpolation_matrix(grid, y)
