@@ -138,3 +138,46 @@ def test_bad_input_names_the_argument():
         solve_hjb_sl(g, cost=cost, n_candidates=2, **kw)
     with pytest.raises(InvalidInput, match="`sigma`"):
         solve_hjb_sl(g, cost=cost, sigma=-1.0, **kw)
+
+
+def _planar():
+    # x' = 1, y' = u: steer around a disc at the origin, cost u^2 + y^2 (test_synthesis)
+    from densafe import SafeControlProblem
+    from densafe.supply import TruncatedGaussian
+
+    dyn = ControlAffine(
+        lambda x: np.stack([np.ones_like(x[0]), np.zeros_like(x[0])]),
+        lambda x: np.stack([np.zeros_like(x[0]), np.ones_like(x[0])])[:, None],
+    )
+    cost = QuadraticCost(R=[[1.0]], state_cost=lambda x: x[1] ** 2)
+    supply = TruncatedGaussian([-1.6, 0.0], np.diag([0.01, 0.04]), [-1.9, -0.5], [-1.3, 0.5])
+    return SafeControlProblem(dyn, cost, 0.5, [-2.0], [2.0],
+                              lambda x: x[0] ** 2 + x[1] ** 2 < 0.4**2, supply,
+                              {"name": "planar disc", "radius": 0.4})
+
+
+def test_algorithm_1_with_the_semi_lagrangian_engine_is_safe_in_simulation():
+    from densafe.density import rollout
+    from densafe.density.rollout import closed_loop
+    from densafe.sl_engine import SemiLagrangianEngine
+    from densafe.synthesis import synthesize
+
+    prob = _planar()
+    grid = Grid([-2, -1.5], [2, 1.5], (81, 61))
+    eng = SemiLagrangianEngine(prob, grid)
+    res = synthesize(prob, grid, max_iter=30, density_options=dict(n_trajectories=1500,
+                     t_s=0.05), progress=False, engine=eng)
+    assert res.converged, res.message
+    assert all(c["passed"] for c in res.checks.values()), res.checks
+    assert res.history[0]["danger_trajectories"] > 0  # the free optimum hits the disc
+    x0 = prob.supply.sample(2000, np.random.default_rng(123))
+    traj = rollout(closed_loop(prob.dynamics, res.controller()), x0, t_s=0.01,
+                   n_steps=400).states
+    assert np.min(np.hypot(traj[:, 0], traj[:, 1])) > 0.4
+    # the engine's adjoint is the exact dual of the chain of a policy it returned
+    dens = eng.adjoint(res.policy, {})
+    assert dens.mass_check is not None and dens.mass_check.passed
+    with pytest.raises(InvalidInput, match="returned"):
+        eng.adjoint(res.policy + 0.1, {})
+    with pytest.raises(InvalidInput, match="unknown option"):
+        SemiLagrangianEngine(prob, grid, cfll=2.0)
