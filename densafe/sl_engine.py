@@ -65,7 +65,7 @@ class SemiLagrangianEngine(SerialEngine):
         if bad:
             raise InvalidInput(f"unknown option(s) of the semi-Lagrangian primal: {bad}; "
                                f"known: {list(self.OPTIONS)}")
-        self.options = {"cfl": DEFAULT_SL_CFL} | options
+        self.options: dict[str, Any] = {"cfl": DEFAULT_SL_CFL} | options
         self.last: SLSolution | None = None
         #: the action of every policy this engine returned (a few MB each), so that the
         #: exact dual of any earlier iterate can be rebuilt (the returned iterate)
@@ -91,8 +91,9 @@ class SemiLagrangianEngine(SerialEngine):
             bshape = (m,) + (1,) * self.grid.ndim
             c0 = np.clip(cost.ref(self.x), self.problem.u_lo.reshape(bshape),
                          self.problem.u_hi.reshape(bshape))
-            return np.asarray(policy, dtype=float) - c0
-        return np.asarray(policy, dtype=float)
+            dev: Array = np.asarray(policy, dtype=float) - c0
+            return dev
+        return np.asarray(policy, dtype=np.float64)
 
     def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Primal:
