@@ -546,7 +546,7 @@ def solve_hjb_sl(
         if callback is not None:
             callback(it, V.reshape(grid.shape), chain.inputs(X, a).reshape((m,) + grid.shape))
         if evaluate_only:
-            converged = res <= rtol * (1 + 1e-9) or solver == "direct"
+            converged = res <= rtol * (1 + 1e-9)
             message = "evaluation only (no improvement)" + (
                 "" if converged else f"; the evaluation missed rtol ({res:.2e})")
             break
@@ -556,7 +556,7 @@ def solve_hjb_sl(
         change = float(np.max(np.abs(a_new - a) / span)) if N else 0.0
         pchange.append(change)
         if change <= ptol:
-            converged = res <= rtol * (1 + 1e-9) or solver == "direct"
+            converged = res <= rtol * (1 + 1e-9)
             message = (f"converged: no action moves by more than {ptol:g} of the range "
                        f"after {it} evaluations" if converged else
                        f"the policy is stable but the last evaluation missed rtol ({res:.2e})")
