@@ -181,3 +181,25 @@ def test_algorithm_1_with_the_semi_lagrangian_engine_is_safe_in_simulation():
         eng.adjoint(res.policy + 0.1, {})
     with pytest.raises(InvalidInput, match="unknown option"):
         SemiLagrangianEngine(prob, grid, cfll=2.0)
+
+
+def test_periodic_transport_against_the_closed_form():
+    """theta' = 1 on a circle, C = 1 + sin(theta) + u^2: u* = 0 and
+    V = 1/kappa + (kappa sin + cos) / (kappa^2 + 1). dt = 4 cells lands on nodes (past the
+    seam), so what is left is the hat-function quadrature of the path cost: second order
+    (measured 2.9e-3, 7.2e-4, 1.8e-4)."""
+    kappa = 0.5
+    errs = []
+    for n in (32, 64, 128):
+        g = Grid([0.0], [2 * math.pi], [n], periodic=[True])
+        s = solve_hjb_sl(g, dynamics=lambda x, u: np.ones_like(x) + 0.0 * u,
+                         cost=QuadraticCost(R=[[1.0]], state_cost=lambda x: 1 + np.sin(x[0])),
+                         kappa=kappa, u_lo=[-1.0], u_hi=[1.0], solver="direct")
+        assert s.converged and s.mode == "constant"
+        assert np.all(s.policy == 0.0)
+        th = g.points()[0]
+        exact = 1 / kappa + (kappa * np.sin(th) + np.cos(th)) / (kappa**2 + 1)
+        errs.append(float(np.max(np.abs(s.value - exact))))
+    order = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(order > 1.8), (errs, order)
+    assert errs[-1] < 3e-4, errs
