@@ -129,6 +129,12 @@ class SLSolution:
         Seconds in ``evaluation``, ``improvement`` and ``total``.
     running, penalty : ndarray, shape (size,)
         ``b_run`` and ``Q (sigma 1_Xd)`` of the returned policy (``b = running + penalty``).
+    P : scipy.sparse.csr_matrix
+        The landing weights of the returned policy's chain.
+    path : list of ndarray, shape (n, size)
+        The path points ``x_i(t_m)``, ``m = 1..substeps``, of the returned policy.
+    weights : ndarray, shape (substeps + 1,)
+        The path weights ``w_m`` (they sum to ``(1 - gamma) / kappa``).
     """
 
     grid: Grid
