@@ -557,7 +557,8 @@ def solve_hjb_sl(
                 "" if converged else f"; the evaluation missed rtol ({res:.2e})")
             break
         t0 = time.perf_counter()
-        a_new = _improve(chain, V, a, alo, ahi, span, n_candidates, refine_tol)
+        q_cur = run + penv + chain.gamma * interpolate_values(grid, V, y)
+        a_new = _improve(chain, V, a, q_cur, alo, ahi, span, n_candidates, refine_tol)
         tim["improvement"] += time.perf_counter() - t0
         change = float(np.max(np.abs(a_new - a) / span)) if N else 0.0
         pchange.append(change)
@@ -584,12 +585,11 @@ def solve_hjb_sl(
                       path=path, weights=chain.w)
 
 
-def _improve(chain: _Chain, V: Array, a: Array, alo: Array, ahi: Array, span: Array,
-             n_candidates: int, refine_tol: float) -> Array:
+def _improve(chain: _Chain, V: Array, a: Array, q_cur: Array, alo: Array, ahi: Array,
+             span: Array, n_candidates: int, refine_tol: float) -> Array:
     """One monotone improvement: lattice then golden section; a node moves only when its
-    Q-value falls below the current action's by more than rounding."""
+    Q-value falls below the current action's (``q_cur``) by more than rounding."""
     m, N = a.shape
-    q_cur = chain.q(a, V)
     best, q_best = a.copy(), q_cur.copy()
     frac = np.linspace(0.0, 1.0, n_candidates)
     lattice = [alo + frac[list(combo)][:, None] * (ahi - alo)
