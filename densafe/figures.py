@@ -37,7 +37,7 @@ def representative_runs(sc: Scenario, policy: Any, *, n_runs: int = N_SAMPLE_RUN
         ``u*`` along its run and ``u0_along`` (T, m): ``u0`` along the run of ``u*``;
         ``samples_us``, ``samples_u0`` (T, n, N): ``N`` runs from ``phi_+``.
     """
-    from densafe.verify import trajectories
+    from densafe.verify import trajectories_many
 
     rr = sc.resolve() if resolved is None else resolved
     prob, g = rr.problem, rr.grid
@@ -45,10 +45,10 @@ def representative_runs(sc: Scenario, policy: Any, *, n_runs: int = N_SAMPLE_RUN
     v = sc.verify
     mean = np.asarray(sc.supply_table["mean"], dtype=float)[:, None]
     x0 = np.concatenate([mean, prob.supply.sample(n_runs, np.random.default_rng(seed))], axis=1)
-    t, xs, us = trajectories(prob, policy, x0, dt=v.dt, horizon=v.horizon, grid=g,
-                             clip_input=v.clip_input)
-    _, x0s, _ = trajectories(prob, u0, x0, dt=v.dt, horizon=v.horizon, grid=g,
-                             clip_input=v.clip_input)
+    # both controllers' runs in one batch (each the same bits as its own call)
+    t, ((xs, us), (x0s, _)) = trajectories_many(prob, [policy, u0], x0, dt=v.dt,
+                                                horizon=v.horizon, grid=g,
+                                                clip_input=v.clip_input)
     along = np.full_like(us[:, :, 0], np.nan)
     ok = np.all(np.isfinite(xs[:, :, 0]), axis=1)
     if ok.any():

@@ -28,7 +28,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -48,7 +48,7 @@ from densafe.tasks import run_tasks, thread_count
 
 __all__ = ["CompiledSystem", "ControllerReport", "RunSummary", "VerificationReport",
            "check_size", "check_step", "clopper_pearson", "liveness", "simulate", "trajectories",
-           "verify"]
+           "trajectories_many", "verify"]
 
 Array = NDArray[np.float64]
 #: Most time steps of all runs of one verification together (``samples * horizon / dt``):
@@ -927,15 +927,85 @@ def trajectories(
         The applied input at the recorded states. A run that becomes non-finite stops
         there (NaN afterwards).
     """
+    t, runs = trajectories_many(problem, [controller], x0, dt=dt, horizon=horizon, grid=grid,
+                                n_records=n_records, clip_input=clip_input)
+    return t, runs[0][0], runs[0][1]
+
+
+def trajectories_many(
+    problem: SafeControlProblem,
+    controllers: Sequence[Callable[[Array], Array]],
+    x0: ArrayLike,
+    *,
+    dt: float,
+    horizon: float,
+    grid: Grid | None = None,
+    n_records: int = 400,
+    clip_input: bool = True,
+) -> tuple[Array, list[tuple[Array, Array]]]:
+    """:func:`trajectories` of several controllers from the same initial states, in one
+    batch: each step advances the runs of every controller at once (one call of the
+    dynamics for all), so the per-step overhead of the vectorized RK4 is paid once.
+
+    Every operation of the step acts on each run (column) alone, so each controller's
+    runs are those of its own :func:`trajectories` call bit for bit.
+
+    Parameters
+    ----------
+    problem : SafeControlProblem
+    controllers : sequence of callables
+        ``u(x)``, state-first ``(n, K) -> (m, K)``; each gets only its own runs.
+    x0 : array_like, shape (n, N) or (n,)
+    dt, horizon, grid, n_records, clip_input :
+        As :func:`trajectories`.
+
+    Returns
+    -------
+    t : ndarray, shape (T,)
+    runs : list of ``(x, u)``
+        Per controller, in order: ``x`` (T, n, N) and ``u`` (T, m, N) as
+        :func:`trajectories` returns them.
+    """
     xa = np.array(x0, dtype=float)
     if xa.ndim == 1:
         xa = xa[:, None]
+    ctrls = list(controllers)
+    if not ctrls:
+        raise InvalidInput("`controllers` must name at least one controller")
+    for j, c in enumerate(ctrls):
+        if not callable(c):
+            raise InvalidArgumentType(f"`controllers[{j}]` must be callable")
     n_steps = _steps(dt, horizon)
     every = max(1, n_steps // max(1, int(n_records)))
-    pol, f = _closed_loop(problem, controller, clip_input)
+    N, C = xa.shape[1], len(ctrls)
+    m = problem.u_lo.size
+    loops = [_closed_loop(problem, c, clip_input)[0] for c in ctrls]
 
-    x = _wrap(xa, grid)
-    ts, xs, us = [0.0], [x.copy()], [pol(x)]
+    def pol_all(x: Array) -> Array:
+        # the input of every run of the batch, each controller on its own columns
+        if C == 1:
+            return loops[0](x)
+        u = np.empty((m, C * N))
+        for j, pj in enumerate(loops):
+            u[:, j * N:(j + 1) * N] = pj(x[:, j * N:(j + 1) * N])
+        return u
+
+    def pol_masked(x: Array, ok: NDArray[np.bool_]) -> Array:
+        # the input at the runs ``ok`` of the whole batch ``x``, NaN at the others
+        if ok.all():
+            return pol_all(x)
+        u = np.full((m, C * N), np.nan)
+        for j, pj in enumerate(loops):
+            idx = j * N + np.flatnonzero(ok[j * N:(j + 1) * N])
+            if idx.size:
+                u[:, idx] = pj(x[:, idx])
+        return u
+
+    def f(x: Array) -> Array:
+        return np.asarray(problem.dynamics(x, pol_all(x)), dtype=float)
+
+    x = _wrap(np.tile(xa, (1, C)), grid)
+    ts, xs, us = [0.0], [x.copy()], [pol_all(x)]
     for k in range(1, n_steps + 1):
         with np.errstate(all="ignore"):
             x = _rk4_step(f, x, dt)
@@ -945,12 +1015,11 @@ def trajectories(
         if k % every == 0:
             ts.append(k * dt)
             xs.append(x.copy())
-            ok = np.all(np.isfinite(x), axis=0)
-            u = np.full((problem.u_lo.size, x.shape[1]), np.nan)
-            if ok.any():
-                u[:, ok] = pol(x[:, ok])
-            us.append(u)
-    return np.asarray(ts), np.stack(xs), np.stack(us)
+            us.append(pol_masked(x, np.all(np.isfinite(x), axis=0)))
+    X, U = np.stack(xs), np.stack(us)
+    runs = [(X[:, :, j * N:(j + 1) * N].copy(), U[:, :, j * N:(j + 1) * N].copy())
+            for j in range(C)]
+    return np.asarray(ts), runs
 
 
 def _summarize(name: str, r: RunSummary, has_distance: bool, has_goal: bool, engine: str,

@@ -345,3 +345,71 @@ def test_verify_takes_the_scenarios_verify_settings():
         verify(prob, ctrl, samples=10, dt=0.1)
     with pytest.raises(TypeError, match="`settings`"):
         verify(prob, ctrl, settings={"dt": 0.1})
+
+
+def _reference_trajectories(prob, controller, x0, dt, horizon, grid=None, n_records=400):
+    """The recorder of the first version, written out: one controller, its own batch."""
+    from densafe.integrators import rk4_step
+
+    lo, hi = prob.u_lo[:, None], prob.u_hi[:, None]
+
+    def pol(x):
+        return np.clip(np.asarray(controller(x), float).reshape(1, x.shape[1]), lo, hi)
+
+    def f(x):
+        return np.asarray(prob.dynamics(x, pol(x)), float)
+
+    n_steps = int(round(horizon / dt))
+    every = max(1, n_steps // n_records)
+    x = np.array(x0, float) if grid is None else grid.wrap(np.array(x0, float))
+    ts, xs, us = [0.0], [x.copy()], [pol(x)]
+    for k in range(1, n_steps + 1):
+        with np.errstate(all="ignore"):
+            x = rk4_step(f, x, dt)
+        x = np.where(np.isfinite(x), x, np.nan)
+        x[:, ~np.all(np.isfinite(x), axis=0)] = np.nan
+        if grid is not None:
+            x = grid.wrap(x)
+        if k % every == 0:
+            ts.append(k * dt)
+            xs.append(x.copy())
+            ok = np.all(np.isfinite(x), axis=0)
+            u = np.full((1, x.shape[1]), np.nan)
+            if ok.any():
+                u[:, ok] = pol(x[:, ok])
+            us.append(u)
+    return np.asarray(ts), np.stack(xs), np.stack(us)
+
+
+def test_trajectories_many_equals_separate_runs_bit_for_bit():
+    """One batch of several controllers (the figures' runs of u* and u0) gives each
+    controller's runs exactly: a grid policy, a callable, and one whose runs blow up."""
+    from densafe.verify import trajectories_many
+
+    par = dubins.Params(speed=1.0, turn_rate_max=1.5)
+    prob = dubins.problem(par)
+    g = Grid([-5.0, -5.0, -np.pi], [5.0, 5.0, np.pi], (9, 9, 12), periodic=[False, False, True])
+    rng = np.random.default_rng(3)
+    gp = GridPolicy(g, 1.5 * np.tanh(rng.standard_normal((1,) + g.shape)))
+
+    def smooth(x):
+        return np.sin(x[0:1] + 2.0 * x[2:3])
+
+    def blows_up(x):  # runs that reach x > 0.4 get a NaN input: they stop there
+        return np.where(x[0:1] > 0.4, np.nan, 0.8)
+
+    x0 = np.array([[0.0, 0.3, -1.0, 0.45], [0.0, 0.2, 1.0, -0.3], [0.1, -2.0, 3.0, 0.0]])
+    kw = {"dt": 1e-2, "horizon": 3.0, "grid": g, "n_records": 50}
+    t, runs = trajectories_many(prob, [gp, smooth, blows_up], x0, **kw)
+    for c, (xs, us) in zip([gp, smooth, blows_up], runs, strict=True):
+        tr, xr, ur = _reference_trajectories(prob, c, x0, **kw)
+        assert np.array_equal(t, tr)
+        assert np.array_equal(xs, xr, equal_nan=True) and np.array_equal(us, ur, equal_nan=True)
+        t1, x1, u1 = trajectories(prob, c, x0, **kw)
+        assert np.array_equal(x1, xr, equal_nan=True) and np.array_equal(u1, ur, equal_nan=True)
+    last = runs[2][0][-1, 0]  # the NaN path: some runs of `blows_up` stopped, some did not
+    assert np.isnan(last).any() and np.isfinite(last).any()
+    with pytest.raises(ValueError, match="controllers"):
+        trajectories_many(prob, [], x0, **kw)
+    with pytest.raises(TypeError, match=r"controllers\[1\]"):
+        trajectories_many(prob, [gp, 3.0], x0, **kw)
