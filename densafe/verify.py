@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
+from densafe._jitcache import cached
 from densafe.errors import InvalidArgumentType, InvalidInput
 from densafe.grid import Grid, cell_corners, corner_sum, off_lattice
 from densafe.integrators import rk4_stage, rk4_step, rk4_update
@@ -449,7 +450,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
             for a in range(n):
                 final[a, i] = x[a]
 
-    return kernel
+    return cached(kernel)  # on disk, keyed by what rhs, nominal, distance are
 
 
 _MC_KERNELS: dict[tuple[int, bool], Any] = {}

@@ -36,6 +36,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from densafe._jitcache import cached
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid, cell_corners, corner_sum, off_lattice
 from densafe.integrators import euler_step, rk4_stage, rk4_step, rk4_update
@@ -372,7 +373,7 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                 for a in range(n):
                     X[a, i] = x[a]
 
-    return kernel
+    return cached(kernel)  # on disk, keyed by what the rhs is (densafe._jitcache)
 
 
 _KERNELS: dict[tuple[int, bool], Any] = {}

@@ -1,0 +1,75 @@
+"""Disk caching for the compiled kernels that take compiled functions as arguments.
+
+The rollout engine (:mod:`densafe.density.rollout`) and the Monte Carlo check
+(:mod:`densafe.verify`) build one kernel per state dimension and controller kind, and call a
+system's compiled ``rhs``, ``nominal`` and ``distance``, passed in as dispatcher arguments
+(their types name them, so they are inlined). numba's own disk cache (``cache=True``) keys
+such a kernel by its argument types, and a dispatcher's type is the dispatcher *object*,
+which a new process rebuilds under a new identity: the cached kernel is never found again,
+and every process compiled the three kernels afresh (15 s of a ``densafe run segway`` at
+load average 4, measured with cProfile).
+
+:func:`cached` gives such a kernel numba's cache with a key that names each dispatcher
+argument by what it is instead: its module, qualified name, the sha256 of its bytecode
+and the path, modification time and size of its source file (numba's own test of a
+cached function's source). A loaded kernel is registered under the argument types of the
+call, so the next calls dispatch to it directly. The machine code is the one compiled
+before, so the results are the same bit for bit. Like numba's cache, a change in a
+function called by the passed one that lives in another file is not seen (numba documents
+the same limit for its own cache); ``NUMBA_CACHE_DIR`` and ``NUMBA_DISABLE_JIT`` act as
+usual.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from typing import Any
+
+from numba.core import types
+from numba.core.caching import FunctionCache
+from numba.core.typing import signature
+
+__all__ = ["cached"]
+
+
+def _stable(t: Any) -> Any:
+    """A dispatcher type as its function's identity and source; other types as they are."""
+    if not isinstance(t, types.Dispatcher):
+        return t
+    f = t.dispatcher.py_func
+    code = f.__code__
+    try:
+        st = os.stat(code.co_filename)
+        stamp: tuple[Any, ...] = (code.co_filename, st.st_mtime, st.st_size)
+    except OSError:
+        stamp = (code.co_filename, None, None)
+    return ("dispatcher", f.__module__, f.__qualname__,
+            hashlib.sha256(code.co_code).hexdigest(), stamp)
+
+
+def _args(sig: Any) -> tuple[Any, ...]:
+    return tuple(sig.args) if hasattr(sig, "args") else tuple(sig)
+
+
+class _DispatcherArgCache(FunctionCache):  # type: ignore[misc]
+    """numba's function cache, keyed with :func:`_stable` argument types."""
+
+    def _index_key(self, sig: Any, codegen: Any) -> Any:
+        key = super()._index_key(sig, codegen)
+        return (tuple(_stable(t) for t in _args(sig)),) + tuple(key[1:])
+
+    def load_overload(self, sig: Any, target_context: Any) -> Any:
+        cres = super().load_overload(sig, target_context)
+        if cres is None:
+            return None
+        # the cached result names rebuilt dispatchers: register it under this call's types
+        return cres._replace(signature=signature(cres.signature.return_type, *_args(sig)))
+
+
+def cached(kernel: Any) -> Any:
+    """Give the numba dispatcher ``kernel`` (not compiled yet) the disk cache above;
+    returns it."""
+    if hasattr(kernel, "py_func"):  # a dispatcher (not under NUMBA_DISABLE_JIT)
+        kernel._cache = _DispatcherArgCache(kernel.py_func)
+    return kernel
