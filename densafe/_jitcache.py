@@ -28,7 +28,7 @@ from typing import Any
 
 from numba.core import types
 from numba.core.caching import FunctionCache
-from numba.core.typing import signature
+from numba.core.typing.templates import signature
 
 __all__ = ["cached"]
 
@@ -52,24 +52,25 @@ def _args(sig: Any) -> tuple[Any, ...]:
     return tuple(sig.args) if hasattr(sig, "args") else tuple(sig)
 
 
-class _DispatcherArgCache(FunctionCache):  # type: ignore[misc]
+class _DispatcherArgCache(FunctionCache):
     """numba's function cache, keyed with :func:`_stable` argument types."""
 
     def _index_key(self, sig: Any, codegen: Any) -> Any:
-        key = super()._index_key(sig, codegen)
+        key = super()._index_key(sig, codegen)  # type: ignore[no-untyped-call]
         return (tuple(_stable(t) for t in _args(sig)),) + tuple(key[1:])
 
     def load_overload(self, sig: Any, target_context: Any) -> Any:
-        cres = super().load_overload(sig, target_context)
+        cres = super().load_overload(sig, target_context)  # type: ignore[no-untyped-call]
         if cres is None:
             return None
         # the cached result names rebuilt dispatchers: register it under this call's types
-        return cres._replace(signature=signature(cres.signature.return_type, *_args(sig)))
+        return cres._replace(signature=signature(  # type: ignore[no-untyped-call]
+            cres.signature.return_type, *_args(sig)))
 
 
 def cached(kernel: Any) -> Any:
     """Give the numba dispatcher ``kernel`` (not compiled yet) the disk cache above;
     returns it."""
     if hasattr(kernel, "py_func"):  # a dispatcher (not under NUMBA_DISABLE_JIT)
-        kernel._cache = _DispatcherArgCache(kernel.py_func)
+        kernel._cache = _DispatcherArgCache(kernel.py_func)  # type: ignore[no-untyped-call]
     return kernel
