@@ -76,3 +76,72 @@ def test_the_key_names_the_function_not_the_object():
     k = cached(call)
     assert k(f, 1.0) == 2.0 and k(g, 1.0) == 3.0  # one overload per function, each its own
     assert np.isfinite(k(f, 0.5))
+
+
+_FACTORY = textwrap.dedent("""
+    import sys
+    import numba
+    from densafe._jitcache import cached
+
+    def make(c):
+        @numba.njit
+        def f(x):
+            return x + c
+        return f
+
+    @numba.njit
+    def call(h, x):
+        return h(x)
+
+    kernel = cached(call)
+    print(kernel(make(float(sys.argv[1])), 0.0))
+""")
+
+
+def test_a_closure_over_other_values_is_not_served_the_cached_code(tmp_path):
+    """A factory's closures share bytecode and file; numba freezes the captured value into
+    the machine code, so the key must carry it: the second process, with another value,
+    must compute with its own (the first run's code would return 1.0)."""
+    mod = tmp_path / "factory.py"
+    mod.write_text(_FACTORY)
+    env_cache = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    import os
+
+    env = dict(os.environ) | env_cache
+    outs = [subprocess.run([sys.executable, str(mod), c], capture_output=True, text=True,
+                           check=True, timeout=300, env=env).stdout.strip()
+            for c in ("1.0", "2.0", "1.0")]
+    assert outs == ["1.0", "2.0", "1.0"]
+
+
+def test_constants_that_cannot_be_named_turn_the_cache_off():
+    from densafe._jitcache import _nameable, _Uncacheable
+
+    def make(c):
+        @numba.njit
+        def f(x):
+            return x + c
+        return f
+
+    f1, f2, f1b = make(1.0), make(2.0), make(1.0)  # the types hold weak references
+    assert _stable(numba.typeof(f1)) != _stable(numba.typeof(f2))
+    assert _stable(numba.typeof(f1)) == _stable(numba.typeof(f1b))
+    arr = np.arange(3.0)
+
+    @numba.njit
+    def g(x):
+        return x + arr[0]
+
+    assert _stable(numba.typeof(g))[-1]  # the array global is part of the key
+
+    class Box:
+        pass
+
+    fb = make(Box())
+    try:
+        _stable(numba.typeof(fb))
+    except _Uncacheable:
+        pass
+    else:  # pragma: no cover - numba may refuse such a closure first
+        raise AssertionError("an object in a closure must not be keyed")
+    assert _nameable((numba.float64,))
