@@ -65,7 +65,15 @@ from densafe.errors import InvalidInput, ScenarioError
 from densafe.grid import Grid
 from densafe.integrators import rk4_step
 from densafe.problem import ControlAffine, SafeControlProblem
-from densafe.verify import RunSummary, _Judge, _outside, _steps, _summarize, _wrap, clopper_pearson
+from densafe.verify import (
+    RunJudge,
+    RunSummary,
+    clopper_pearson,
+    outside_grid,
+    step_count,
+    summarize_runs,
+    wrap_periodic,
+)
 
 __all__ = ["ROBUSTNESS_KEYS", "Perturbation", "check_table", "check_against", "entries",
            "simulate_perturbed", "summarize", "compare", "margin", "MARGIN_KINDS",
@@ -404,8 +412,8 @@ class _Sampled:
         if k % pert.hold_steps == 0 or self.held is None:
             xm = x
             if pert.noise_std is not None:
-                xm = _wrap(x + pert.noise_std[:, None] * self.rng.standard_normal(x.shape),
-                           self.grid)
+                noise = pert.noise_std[:, None] * self.rng.standard_normal(x.shape)
+                xm = wrap_periodic(x + noise, self.grid)
             self.held = self.loop.command(xm)
         buf = self.buf
         buf.append(self.held)
@@ -418,14 +426,14 @@ class _Sampled:
 class _Record:
     """What :func:`simulate_perturbed` records of the runs, step by step."""
 
-    def __init__(self, x: Array, judge: _Judge, grid: Grid | None) -> None:
+    def __init__(self, x: Array, judge: RunJudge, grid: Grid | None) -> None:
         N = x.shape[1]
         self.judge, self.grid = judge, grid
         d, bad = judge.judge(x)
         self.clear = d.copy()
         self.start = bad.copy()
         self.t_un = np.where(bad, 0.0, -1.0)
-        self.left = _outside(x, grid)
+        self.left = outside_grid(x, grid)
         self.div = np.zeros(N, dtype=bool)
         self.goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
 
@@ -439,13 +447,13 @@ class _Record:
             self.div |= newdead
             t_un[newdead] = np.where(t_un[newdead] < 0, (k + 1) * dt, t_un[newdead])
         xn = np.where(fin[None], xn, x)
-        xn = _wrap(xn, self.grid)
+        xn = wrap_periodic(xn, self.grid)
         live = ~self.div
         d, bad = self.judge.judge(xn)
         self.clear = np.where(live, np.fmin(self.clear, d), self.clear)
         new = live & bad & (t_un < 0)
         t_un[new] = (k + 1) * dt
-        self.left |= live & _outside(xn, self.grid)
+        self.left |= live & outside_grid(xn, self.grid)
         if self.judge.goal_mode == "ever":
             self.goal |= live & self.judge.at_goal(xn)
         return xn
@@ -469,7 +477,7 @@ def simulate_perturbed(
     *,
     dt: float,
     horizon: float,
-    judge: _Judge,
+    judge: RunJudge,
     grid: Grid | None = None,
     plants: Sequence[Callable[..., Any]] | None = None,
     plant_of_run: NDArray[np.int64] | None = None,
@@ -485,7 +493,7 @@ def simulate_perturbed(
     """
     n, N = x0.shape
     m = problem.u_lo.size
-    n_steps = _steps(dt, horizon)
+    n_steps = step_count(dt, horizon)
     width = np.maximum(problem.u_hi - problem.u_lo, 1e-300)[:, None]
     rng = np.random.default_rng(seed)
     plist = list(plants) if plants is not None else [problem.dynamics]
@@ -496,7 +504,7 @@ def simulate_perturbed(
         w = pert.disturbance[:, None] * rng.choice([-1.0, 1.0], size=(n, N))
     loop = _Loop(problem, controller, plist, which, w, clip_input)
     sampled = _Sampled(loop, pert, rng, grid)
-    x = _wrap(np.array(x0, dtype=float), grid)
+    x = wrap_periodic(np.array(x0, dtype=float), grid)
     rec = _Record(x, judge, grid)
     cost = np.zeros(N)
     jumps = np.zeros(N)
@@ -525,7 +533,7 @@ def simulate_perturbed(
 def summarize(name: str, pr: PerturbedRuns, *, has_distance: bool, has_goal: bool,
               wall: float) -> dict[str, Any]:
     """A row: :class:`~densafe.verify.ControllerReport`'s keys and ``input_jumps_per_run``."""
-    row = _summarize(name, pr.runs, has_distance, has_goal, "robustness", wall).to_dict()
+    row = summarize_runs(name, pr.runs, has_distance, has_goal, "robustness", wall).to_dict()
     row["input_jumps_per_run"] = float(pr.jumps.mean())
     return row
 
@@ -538,7 +546,7 @@ class Setup:
     sc: Any
     problem: SafeControlProblem
     grid: Grid
-    judge: _Judge
+    judge: RunJudge
     has_distance: bool
     has_goal: bool
     dt: float
@@ -549,7 +557,7 @@ class Setup:
     def of(cls, sc: Any) -> Setup:
         dist = sc.system.distance(sc.params)
         goal = sc.system.goal(sc.params)
-        judge = _Judge(sc.system.danger(sc.params), dist, goal, sc.system.goal_mode)
+        judge = RunJudge(sc.system.danger(sc.params), dist, goal, sc.system.goal_mode)
         return cls(sc, sc.problem(), sc.grid(), judge, dist is not None, goal is not None,
                    float(sc.verify.dt), float(sc.verify.horizon), bool(sc.verify.clip_input))
 

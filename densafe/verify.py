@@ -47,9 +47,10 @@ from densafe.resources import check_memory, check_steps
 from densafe.signals import check_interrupt
 from densafe.tasks import run_tasks, thread_count
 
-__all__ = ["CompiledSystem", "ControllerReport", "RunSummary", "VerificationReport",
-           "check_size", "check_step", "clopper_pearson", "liveness", "simulate", "trajectories",
-           "trajectories_many", "verify"]
+__all__ = ["CompiledSystem", "ControllerReport", "RunJudge", "RunSummary",
+           "VerificationReport", "check_size", "check_step", "clopper_pearson", "liveness",
+           "outside_grid", "simulate", "step_count", "summarize_runs", "trajectories",
+           "trajectories_many", "verify", "wrap_periodic"]
 
 Array = NDArray[np.float64]
 #: Most time steps of all runs of one verification together (``samples * horizon / dt``):
@@ -508,20 +509,24 @@ def _mc_kernel(use_grid: bool, *args: Any) -> None:
 # ---------------------------------------------------------------------- vectorized engine
 
 
-def _wrap(x: Array, grid: Grid | None) -> Array:
+def wrap_periodic(x: Array, grid: Grid | None) -> Array:
+    """States ``x`` (n, N) with the grid's periodic coordinates wrapped (as they are
+    without a grid or periodic axes); shared with :mod:`densafe.robustness`."""
     if grid is None or not grid.any_periodic:
         return x
     return grid.wrap(x)
 
 
-def _outside(x: Array, grid: Grid | None) -> NDArray[np.bool_]:
+def outside_grid(x: Array, grid: Grid | None) -> NDArray[np.bool_]:
+    """Which runs (columns of ``x``) are outside the grid's box or not finite (none
+    without a grid)."""
     if grid is None:
         return np.zeros(x.shape[1], dtype=bool)
     fin = np.all(np.isfinite(x), axis=0)
     return np.asarray(fin & ~grid.contains(np.where(np.isfinite(x), x, 0.0)))
 
 
-class _Judge:
+class RunJudge:
     """Danger, distance and goal tests of a run, vectorized over runs."""
 
     def __init__(self, danger: Callable[[Array], Any] | None,
@@ -568,17 +573,17 @@ def _closed_loop(
 
 
 def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array], x0: Array,
-                dt: float, n_steps: int, grid: Grid | None, judge: _Judge,
+                dt: float, n_steps: int, grid: Grid | None, judge: RunJudge,
                 clip: bool) -> RunSummary:
     pol, f = _closed_loop(problem, controller, clip)
 
     N = x0.shape[1]
-    x = _wrap(np.array(x0, dtype=float), grid)
+    x = wrap_periodic(np.array(x0, dtype=float), grid)
     d, bad = judge.judge(x)
     clear = d.copy()
     start = bad.copy()
     t_un = np.where(bad, 0.0, -1.0)
-    left = _outside(x, grid)
+    left = outside_grid(x, grid)
     div = np.zeros(N, dtype=bool)
     goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
     cost = np.zeros(N)
@@ -602,13 +607,13 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
             t_un[dead] = np.where(t_un[dead] < 0, (k + 1) * dt, t_un[dead])
             alive[dead] = False
             idx, xn = idx[fin], xn[:, fin]
-        xn = _wrap(xn, grid)
+        xn = wrap_periodic(xn, grid)
         x[:, idx] = xn
         d, bad = judge.judge(xn)
         clear[idx] = np.fmin(clear[idx], d)
         new = bad & (t_un[idx] < 0)
         t_un[idx[new]] = (k + 1) * dt
-        left[idx] |= _outside(xn, grid)
+        left[idx] |= outside_grid(xn, grid)
         if judge.goal_mode == "ever":
             goal[idx] |= judge.at_goal(xn)
     if judge.goal_mode == "final":
@@ -619,7 +624,8 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
 
 
 # ---------------------------------------------------------------------- drivers
-def _steps(dt: float, horizon: float) -> int:
+def step_count(dt: float, horizon: float) -> int:
+    """RK4 steps of ``dt`` in ``horizon``, both checked (ValueError naming them)."""
     if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
         raise InvalidInput(f"`dt` must be positive and finite, got {dt!r}")
     if not (isinstance(horizon, int | float) and math.isfinite(horizon) and horizon > 0):
@@ -670,7 +676,7 @@ def check_size(samples: int, n: int, m: int, *, dt: float, horizon: float,
         raise InvalidInput(f"`samples` must be a positive integer, got {samples!r}")
     if not (isinstance(chunk, int | np.integer) and chunk >= 1):
         raise InvalidInput(f"`chunk` must be a positive integer, got {chunk!r}")
-    steps = _steps(dt, horizon)
+    steps = step_count(dt, horizon)
     total = float(samples) * steps
     if total > MAX_RUN_STEPS:
         raise InvalidInput(
@@ -780,7 +786,7 @@ def _reference_is_compiled(cost: QuadraticCost, compiled: CompiledSystem, n: int
 
 def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: CompiledSystem,
                   x0: Array, dt: float, n_steps: int, grid: Grid | None, clip: bool,
-                  goal: _Judge) -> RunSummary:
+                  goal: RunJudge) -> RunSummary:
     n, N = x0.shape
     m = problem.u_lo.size
     box = grid if grid is not None else (controller.grid if isinstance(controller, GridPolicy)
@@ -814,7 +820,7 @@ def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: Compil
     clear, c = np.empty(N), np.empty(N)
     flags = np.zeros((N, 4), dtype=np.int8)
     t_un, final = np.empty(N), np.empty((n, N))
-    x = np.ascontiguousarray(_wrap(np.asarray(x0, float), box))
+    x = np.ascontiguousarray(wrap_periodic(np.asarray(x0, float), box))
     _mc_kernel(use_grid, compiled.rhs, compiled.nominal, compiled.distance,
                np.ascontiguousarray(compiled.p, dtype=float), x, float(dt), int(n_steps),
                table, lo, dx, shape, strides, per, commit, gap, blo, bhi, bool(clip),
@@ -822,7 +828,7 @@ def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: Compil
                np.ascontiguousarray(cost.R), cost.reference is not None, float(problem.kappa),
                clear, c, flags, t_un, final)
     div = flags[:, 3] > 0
-    left = (flags[:, 2] > 0) | _outside(x, box)
+    left = (flags[:, 2] > 0) | outside_grid(x, box)
     return RunSummary(clearance=clear, unsafe=flags[:, 0] > 0, start_unsafe=flags[:, 1] > 0,
                       left_grid=left, diverged=div, goal=goal.at_goal(final) & ~div,
                       t_unsafe=t_un, cost=c, final=final)
@@ -888,12 +894,12 @@ def simulate(
         raise InvalidInput(f"`x0` must have shape ({n}, N), got {xa.shape}")
     if grid is not None and grid.ndim != n:
         raise InvalidInput(f"`grid` has {grid.ndim} axes but the problem {n} states")
-    n_steps = _steps(dt, horizon)
+    n_steps = step_count(dt, horizon)
     dist = problem.distance if distance is None else distance
     dang = danger
     if dang is None and dist is None:
         dang = problem.danger
-    judge = _Judge(dang, dist, goal, goal_mode)
+    judge = RunJudge(dang, dist, goal, goal_mode)
     fast = _compiled_ok(problem, controller, compiled, nominal, n, grid)
     if engine == "compiled" and not fast:
         raise InvalidInput("`engine`='compiled' needs `compiled`, a QuadraticCost without state "
@@ -975,7 +981,7 @@ def trajectories_many(
     for j, c in enumerate(ctrls):
         if not callable(c):
             raise InvalidArgumentType(f"`controllers[{j}]` must be callable")
-    n_steps = _steps(dt, horizon)
+    n_steps = step_count(dt, horizon)
     every = max(1, n_steps // max(1, int(n_records)))
     N, C = xa.shape[1], len(ctrls)
     m = problem.u_lo.size
@@ -1004,14 +1010,14 @@ def trajectories_many(
     def f(x: Array) -> Array:
         return np.asarray(problem.dynamics(x, pol_all(x)), dtype=float)
 
-    x = _wrap(np.tile(xa, (1, C)), grid)
+    x = wrap_periodic(np.tile(xa, (1, C)), grid)
     ts, xs, us = [0.0], [x.copy()], [pol_all(x)]
     for k in range(1, n_steps + 1):
         with np.errstate(all="ignore"):
             x = rk4_step(f, x, dt)
         x = np.where(np.isfinite(x), x, np.nan)
         x[:, ~np.all(np.isfinite(x), axis=0)] = np.nan
-        x = _wrap(x, grid)
+        x = wrap_periodic(x, grid)
         if k % every == 0:
             ts.append(k * dt)
             xs.append(x.copy())
@@ -1022,8 +1028,9 @@ def trajectories_many(
     return np.asarray(ts), runs
 
 
-def _summarize(name: str, r: RunSummary, has_distance: bool, has_goal: bool, engine: str,
-               wall: float) -> ControllerReport:
+def summarize_runs(name: str, r: RunSummary, has_distance: bool, has_goal: bool,
+                   engine: str, wall: float) -> ControllerReport:
+    """A controller's :class:`ControllerReport` from its runs' :class:`RunSummary`."""
     n = r.unsafe.size
     k = int(r.unsafe.sum())
     cl = r.clearance
@@ -1190,7 +1197,7 @@ def verify(
                 engine="vectorized" if eng == "vectorized" else "compiled")
             res = _in_chunks(sim, x0, int(chunk), _threads() if eng == "compiled" else 1, bar)
             summaries[nm] = res
-            reports[nm] = _summarize(nm, res, dist is not None, goal is not None, eng,
+            reports[nm] = summarize_runs(nm, res, dist is not None, goal is not None, eng,
                                      time.perf_counter() - t0)
     finally:
         if bar is not None:

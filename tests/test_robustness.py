@@ -21,7 +21,7 @@ from densafe.robustness import (
 )
 from densafe.scenario import load_scenario
 from densafe.supply import TruncatedGaussian
-from densafe.verify import _Judge, simulate
+from densafe.verify import RunJudge, simulate
 
 # A 1-D plant x' = u + bias, nominal controller u0 = clip(-k (x - 0.5)), danger x > 0.5 + c.
 LINE = '''
@@ -141,7 +141,7 @@ def test_scenario_errors_name_the_key(line):
 
 
 def _judge(sc):
-    return _Judge(sc.system.danger(sc.params), sc.system.distance(sc.params), None, "final")
+    return RunJudge(sc.system.danger(sc.params), sc.system.distance(sc.params), None, "final")
 
 
 @pytest.mark.parametrize("delay,hold", [(0, 2), (7, 1), (5, 3)])
@@ -186,7 +186,7 @@ def test_sensor_noise_has_the_given_std_per_state():
     x0 = np.zeros((2, 500))
     pert = Perturbation("n", noise_std=np.array([0.1, 0.01]))
     simulate_perturbed(prob, ctrl, x0, pert, dt=0.1, horizon=2.0,
-                       judge=_Judge(prob.danger, None, None, "final"), seed=3)
+                       judge=RunJudge(prob.danger, None, None, "final"), seed=3)
     e = np.concatenate(seen, axis=1)
     np.testing.assert_allclose(e.std(axis=1), [0.1, 0.01], rtol=0.03)
     assert abs(np.corrcoef(e)[0, 1]) < 0.03
@@ -197,7 +197,7 @@ def test_input_noise_and_disturbance_enter_the_plant_exactly():
         dynamics=ControlAffine.linear([[0.0]], [[1.0]]), cost=QuadraticCost(R=np.eye(1)),
         kappa=1.0, u_lo=[-1e3], u_hi=[1e3], danger=lambda x: np.zeros(x.shape[1:], bool),
         supply=TruncatedGaussian(mean=[0.0], cov=[1.0], lo=[-1.0], hi=[1.0]))
-    judge = _Judge(prob.danger, None, None, "final")
+    judge = RunJudge(prob.danger, None, None, "final")
     zero = lambda x: np.zeros((1, x.shape[1]))  # noqa: E731
     x0 = np.zeros((1, 4000))
     r = simulate_perturbed(prob, zero, x0, Perturbation("i", input_std=np.array([2.0])),

@@ -289,7 +289,7 @@ def test_the_compiled_engine_on_threads_is_bit_equal_to_one_thread(monkeypatch):
               nominal=acc.u0(par), goal=acc.goal(par), seed=5, chunk=40)  # 8 chunks
     runs: dict[bool, dict[str, object]] = {}
     threads: dict[bool, list[int]] = {}
-    real_summarize, real_tasks = V._summarize, V.run_tasks
+    real_summarize, real_tasks = V.summarize_runs, V.run_tasks
     for mode in (False, True):
         monkeypatch.setattr(V, "PARALLEL", mode)
         got: dict[str, object] = {}
@@ -303,7 +303,7 @@ def test_the_compiled_engine_on_threads_is_bit_equal_to_one_thread(monkeypatch):
             used.append(t)
             return real_tasks(task, n, t)
 
-        monkeypatch.setattr(V, "_summarize", summarize)
+        monkeypatch.setattr(V, "summarize_runs", summarize)
         monkeypatch.setattr(V, "run_tasks", tasks)
         rep = verify(prob, {"u*": pol}, **kw)
         assert {c.engine for c in rep.controllers.values()} == {"compiled"}
