@@ -308,13 +308,17 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     near = ndimage.maximum_filter(
         danger.astype(np.uint8), size=[2 * r + 1 for r in reach],
         mode=["wrap" if p else "constant" for p in grid.periodic], cval=0).astype(bool)
+
     def nodes(start: int, stop: int) -> Array:
         idx = np.unravel_index(np.arange(start, stop), grid.shape)
         return np.stack([grid.lo[k] + idx[k] * grid.spacing[k] for k in range(grid.ndim)])
 
+    def nominal(xs: Array) -> Array:
+        u: Array = np.clip(np.asarray(u0(xs), dtype=float).reshape(lo.shape[0], -1), lo, hi)
+        return u
+
     def closed(xs: Array) -> Array:
-        u = np.clip(np.asarray(u0(xs), dtype=float).reshape(lo.shape[0], -1), lo, hi)
-        return np.asarray(dyn(xs, u), dtype=float)
+        return np.asarray(dyn(xs, nominal(xs)), dtype=float)
 
     chunks = [(i, min(i + _REGION_CHUNK, grid.size)) for i in range(0, grid.size,
                                                                       _REGION_CHUNK)]
@@ -328,9 +332,7 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     glo, ghi = grid.lo[:, None], grid.hi[:, None]
     bounded = ~np.asarray(grid.periodic, bool)
 
-    def clean(xs: Array) -> NDArray[np.bool_]:
-        u = np.asarray(u0(xs), dtype=float).reshape(lo.shape[0], -1)
-        uc = np.clip(u, lo, hi)
+    def clean(xs: Array, uc: Array) -> NDArray[np.bool_]:
         ok = np.asarray(cost(xs, uc), dtype=float) <= cost_tol
         ok &= np.all(np.isfinite(xs), axis=0)
         if bounded.any():
@@ -342,16 +344,16 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     region = np.zeros(grid.size, bool)
     for start, stop in chunks:  # the nodes in chunks: memory independent of the grid
         x = nodes(start, stop)
-        keep = clean(x)
-        alive, x = np.arange(start, stop)[keep], x[:, keep]
-        for _ in range(steps):
-            if alive.size == 0:
+        alive = np.arange(start, stop)
+        for step in range(steps + 1):
+            uc = nominal(x)  # u0 at the states: the cost test, then RK4's first stage
+            keep = clean(x, uc)
+            alive, x, uc = alive[keep], x[:, keep], uc[:, keep]
+            if step == steps or alive.size == 0:
                 break
-            x = rk4_step(closed, x, dt)
+            x = rk4_step(closed, x, dt, np.asarray(dyn(x, uc), dtype=float))
             if grid.any_periodic:
                 x = grid.wrap(x)
-            keep = clean(x)
-            alive, x = alive[keep], x[:, keep]
         region[alive] = True
     return region.reshape(grid.shape)
 
