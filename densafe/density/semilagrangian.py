@@ -286,6 +286,47 @@ def interpolation_weights(grid: Grid, y: Array) -> tuple[NDArray[np.int64], Arra
     return cols, w
 
 
+@numba.njit(cache=True, inline="always")
+def cell_of(y, i, lo, dx, shape, periodic, i0, i1, th):  # type: ignore[no-untyped-def]
+    """The multilinear cell of the state ``y[:, i]`` into ``i0``, ``i1`` (its lower and
+    upper node per axis) and ``th`` (the offsets in ``[0, 1]``): bounded axes projected
+    onto the box, periodic ones wrapped (the cell past the last node blends it with node
+    0). Inlined into :func:`interpolation_weights`' kernel and
+    :func:`densafe.hjb.semilagrangian.interpolate_values`' so both use the same weights."""
+    for k in range(y.shape[0]):
+        nk = shape[k]
+        t = (y[k, i] - lo[k]) / dx[k]
+        if periodic[k]:
+            t = t - nk * np.floor(t / nk)
+            f = np.floor(t)
+            th[k] = t - f
+            a = np.int64(f) % nk  # t may round up to exactly nk
+            i0[k] = a
+            i1[k] = (a + 1) % nk
+        else:
+            t = min(max(t, 0.0), nk - 1.0)
+            a = min(np.int64(np.floor(t)), nk - 2)
+            th[k] = t - a
+            i0[k] = a
+            i1[k] = a + 1
+
+
+@numba.njit(cache=True, inline="always")
+def corner_of(c, n, i0, i1, th, strides):  # type: ignore[no-untyped-def]
+    """Corner ``c`` (bit ``n - 1 - k`` picks axis ``k``'s upper node) of the cell from
+    :func:`cell_of`: ``(flat node index, multilinear weight)``."""
+    col = 0
+    wt = 1.0
+    for k in range(n):
+        if (c >> (n - 1 - k)) & 1:
+            col += i1[k] * strides[k]
+            wt *= th[k]
+        else:
+            col += i0[k] * strides[k]
+            wt *= 1.0 - th[k]
+    return col, wt
+
+
 @numba.njit(cache=True)
 def _weights(y, lo, dx, shape, strides, periodic, cols, w):  # type: ignore[no-untyped-def]
     n, N = y.shape
@@ -294,34 +335,9 @@ def _weights(y, lo, dx, shape, strides, periodic, cols, w):  # type: ignore[no-u
     i1 = np.empty(n, dtype=np.int64)
     th = np.empty(n)
     for i in range(N):
-        for k in range(n):
-            nk = shape[k]
-            t = (y[k, i] - lo[k]) / dx[k]
-            if periodic[k]:
-                t = t - nk * np.floor(t / nk)
-                f = np.floor(t)
-                th[k] = t - f
-                a = np.int64(f) % nk  # t may round up to exactly nk
-                i0[k] = a
-                i1[k] = (a + 1) % nk
-            else:
-                t = min(max(t, 0.0), nk - 1.0)
-                a = min(np.int64(np.floor(t)), nk - 2)
-                th[k] = t - a
-                i0[k] = a
-                i1[k] = a + 1
+        cell_of(y, i, lo, dx, shape, periodic, i0, i1, th)
         for c in range(K):
-            col = 0
-            wt = 1.0
-            for k in range(n):
-                if (c >> (n - 1 - k)) & 1:
-                    col += i1[k] * strides[k]
-                    wt *= th[k]
-                else:
-                    col += i0[k] * strides[k]
-                    wt *= 1.0 - th[k]
-            cols[i, c] = col
-            w[i, c] = wt
+            cols[i, c], w[i, c] = corner_of(c, n, i0, i1, th, strides)
 
 
 def interpolation_matrix(grid: Grid, y: Array) -> sp.csr_matrix:

@@ -75,7 +75,9 @@ import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
 from densafe.density.semilagrangian import (
+    cell_of,
     cfl_step,
+    corner_of,
     interpolation_matrix,
     interpolation_weights,
     path_weights,
@@ -221,33 +223,10 @@ def _interp(y, lo, dx, shape, strides, periodic, table, out):  # type: ignore[no
     i1 = np.empty(n, dtype=np.int64)
     th = np.empty(n)
     for i in range(N):
-        for k in range(n):
-            nk = shape[k]
-            t = (y[k, i] - lo[k]) / dx[k]
-            if periodic[k]:
-                t = t - nk * np.floor(t / nk)
-                f = np.floor(t)
-                th[k] = t - f
-                a = np.int64(f) % nk
-                i0[k] = a
-                i1[k] = (a + 1) % nk
-            else:
-                t = min(max(t, 0.0), nk - 1.0)
-                a = min(np.int64(np.floor(t)), nk - 2)
-                th[k] = t - a
-                i0[k] = a
-                i1[k] = a + 1
+        cell_of(y, i, lo, dx, shape, periodic, i0, i1, th)
         s = 0.0
         for c in range(K):
-            col = 0
-            wt = 1.0
-            for k in range(n):
-                if (c >> (n - 1 - k)) & 1:
-                    col += i1[k] * strides[k]
-                    wt *= th[k]
-                else:
-                    col += i0[k] * strides[k]
-                    wt *= 1.0 - th[k]
+            col, wt = corner_of(c, n, i0, i1, th, strides)
             if wt != 0.0:
                 s += wt * table[col]
         out[i] = s
