@@ -693,12 +693,6 @@ def _check_density_options(method: str, opts: Mapping[str, Any]) -> None:
             )
 
 
-def _settings(
-    settings: SynthesisSettings | None, overrides: Mapping[str, Any]
-) -> SynthesisSettings:
-    return SynthesisSettings.of(settings, **overrides)
-
-
 def _ascent(st: SynthesisSettings, state: LoopState, viol: Array, fraction: float,
             engine: Engine) -> Array:
     """Step 5: the projected multiplier step (fixed, or scale-free with growth)."""
@@ -914,7 +908,7 @@ def synthesize(
     SynthesisResult
     """
     t_start = time.perf_counter()
-    st = _settings(settings, overrides)
+    st = SynthesisSettings.of(settings, **overrides)
     if not isinstance(problem, SafeControlProblem):
         raise InvalidArgumentType(
             f"`problem` must be a SafeControlProblem, got {type(problem).__name__}")
