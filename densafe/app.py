@@ -57,7 +57,7 @@ from densafe.io import (
     sha256_file,
 )
 from densafe.policy import GridPolicy
-from densafe.report import console_lines, goal_ok, liveness_lines, report_md
+from densafe.report import console_lines, edge_lines, goal_ok, liveness_lines, report_md
 from densafe.resources import check_memory, hjb_bytes
 from densafe.rundir import (
     RUN_FILES,
@@ -368,7 +368,8 @@ def _run_locked(rr: ResolvedRun, out_dir: Path, resume: bool, progress: bool, fi
                       f"{err.strerror or err} (they are complete in {staging}; the next "
                       "`densafe run` or `densafe verify` of the folder finishes the move)"
                       ) from err
-    print("\n".join(console_lines(ver) + liveness_lines(ver, sc.verify.require_goal)))
+    print("\n".join(console_lines(ver) + edge_lines(ver)
+                    + liveness_lines(ver, sc.verify.require_goal)))
     print(f"wrote {out_dir} (run {run_id}): {', '.join(RUN_FILES)} and {len(figs)} figures "
           f"in {time.perf_counter() - t0:.0f} s; exit {code}")
     return code
@@ -659,7 +660,8 @@ def _verify_locked(d: Path, scen: Path, samples: int | None, seed: int | None,
         _drop_staging(staging)
         raise
     _commit(d, staging)
-    print("\n".join(console_lines(ver) + liveness_lines(ver, sc.verify.require_goal)
+    print("\n".join(console_lines(ver) + edge_lines(ver)
+                    + liveness_lines(ver, sc.verify.require_goal)
                     + ([""] + rob_lines if rob_lines else [])))
     safe = ver["controllers"]["u*"]["n_unsafe"] == 0
     return EXIT_OK if safe and goal_ok(ver, sc.verify.require_goal) else EXIT_FAILED

@@ -3,7 +3,8 @@
 The verification table is one table (:data:`VERIFY_COLUMNS`, its cells from
 :func:`verify_rows`; its numbers are verify.json's) rendered three ways: the console lines
 (:func:`console_lines`), report.md's table (:func:`markdown_table`, in :func:`report_md`)
-and report.html's (:func:`render_html`). The liveness warnings (:func:`liveness_lines`) and
+and report.html's (:func:`render_html`). The warnings about runs leaving the grid
+(:func:`edge_lines`) and about liveness (:func:`liveness_lines`) and
 the optimality table (:func:`optimality_lines`) are here too.
 
 :func:`render_html` turns a run's ``report.json`` and ``scenario.json`` documents into one
@@ -26,7 +27,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["render_html", "summary", "report_md", "console_lines", "markdown_table",
-           "verify_rows", "liveness_lines", "optimality_lines", "goal_ok", "VERIFY_COLUMNS"]
+           "verify_rows", "edge_lines", "liveness_lines", "optimality_lines", "goal_ok",
+           "VERIFY_COLUMNS"]
 
 _MIME = {".png": "image/png", ".svg": "image/svg+xml", ".pdf": "application/pdf"}
 
@@ -259,6 +261,24 @@ def goal_ok(ver: Mapping[str, Any], require_goal: float | None) -> bool:
     return g is not None and g >= require_goal
 
 
+def edge_lines(ver: Mapping[str, Any]) -> list[str]:
+    """The console warnings about runs of u* that left the grid's box (empty when none
+    did): where they first left it, per axis and side, and the bound to widen. Outside the
+    box the policy table is only extrapolated, so the verification's verdict there rests
+    on an input the synthesis never computed."""
+    c = (ver.get("controllers") or {}).get("u*")
+    if not c or not c.get("n_left_grid"):
+        return []
+    where = c.get("left_grid_where") or []
+    parts = [f"axis {e['axis']} {'below lo' if e['side'] == 'lo' else 'above hi'}: "
+             f"{e['runs']} ({e['unsafe']} unsafe)" for e in where]
+    widen = ", ".join(f"`grid.{e['side']}[{e['axis']}]`" for e in where)
+    return [f"warning: {c['n_left_grid']} of {c['n_runs']} runs of u* left the grid's box"
+            + (f" ({'; '.join(parts)})" if parts else "")
+            + ", where the policy table is only extrapolated"
+            + (f": widen {widen}" if widen else "")]
+
+
 def liveness_lines(ver: Mapping[str, Any], require_goal: float | None) -> list[str]:
     """The console warnings about liveness (empty when u* is live)."""
     live = (ver.get("liveness") or {}).get("u*")
@@ -324,6 +344,9 @@ def report_md(report: Mapping[str, Any]) -> str:
     ver = report.get("verification")
     if ver:
         lines += [""] + markdown_table(ver)
+        edge = edge_lines(ver)
+        if edge:
+            lines += [""] + [e.replace("warning: ", "**Warning:** ", 1) for e in edge]
         if ver.get("robustness"):
             from densafe.robustness import robustness_lines
 

@@ -69,6 +69,7 @@ from densafe.verify import (
     RunJudge,
     RunSummary,
     clopper_pearson,
+    exit_side,
     outside_grid,
     step_count,
     summarize_runs,
@@ -434,6 +435,7 @@ class _Record:
         self.start = bad.copy()
         self.t_un = np.where(bad, 0.0, -1.0)
         self.left = outside_grid(x, grid)
+        self.side = exit_side(x, grid)
         self.div = np.zeros(N, dtype=bool)
         self.goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
 
@@ -454,6 +456,9 @@ class _Record:
         new = live & bad & (t_un < 0)
         t_un[new] = (k + 1) * dt
         self.left |= live & outside_grid(xn, self.grid)
+        fresh = live & (self.side < 0)
+        if self.grid is not None and fresh.any():
+            self.side[fresh] = exit_side(xn[:, fresh], self.grid)
         if self.judge.goal_mode == "ever":
             self.goal |= live & self.judge.at_goal(xn)
         return xn
@@ -466,7 +471,8 @@ class _Record:
             else self.goal
         return RunSummary(clearance=self.clear, unsafe=(self.t_un >= 0) | self.div,
                           start_unsafe=self.start, left_grid=self.left, diverged=self.div,
-                          goal=goal, t_unsafe=self.t_un, cost=cost, final=x)
+                          goal=goal, t_unsafe=self.t_un, cost=cost, final=x,
+                          left_side=self.side)
 
 
 def simulate_perturbed(

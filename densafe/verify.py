@@ -29,7 +29,7 @@ import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 import numba
@@ -49,8 +49,8 @@ from densafe.tasks import run_tasks, thread_count
 
 __all__ = ["CompiledSystem", "ControllerReport", "RunJudge", "RunSummary",
            "VerificationReport", "check_size", "check_step", "clopper_pearson", "liveness",
-           "outside_grid", "simulate", "step_count", "summarize_runs", "trajectories",
-           "trajectories_many", "verify", "wrap_periodic"]
+           "exit_side", "left_grid_where", "outside_grid", "simulate", "step_count",
+           "summarize_runs", "trajectories", "trajectories_many", "verify", "wrap_periodic"]
 
 Array = NDArray[np.float64]
 #: Most time steps of all runs of one verification together (``samples * horizon / dt``):
@@ -127,6 +127,9 @@ class RunSummary:
     unsafe, start_unsafe, left_grid, diverged, goal : ndarray of bool, shape (N,)
         Entered ``X_d`` (or diverged); was in it at ``t = 0``; left the grid's box on a
         bounded axis; became non-finite; met the goal test.
+    left_side : ndarray of int, shape (N,)
+        Where a run first left the grid's box: ``2 k`` below ``lo[k]``, ``2 k + 1`` above
+        ``hi[k]`` (the lowest such axis of that state), ``-1`` for runs that never left.
     t_unsafe : ndarray, shape (N,)
         First time in ``X_d`` (-1 if never).
     cost : ndarray, shape (N,)
@@ -144,6 +147,7 @@ class RunSummary:
     t_unsafe: Array
     cost: Array
     final: Array
+    left_side: NDArray[np.int64]
 
     @staticmethod
     def concatenate(parts: list[RunSummary]) -> RunSummary:
@@ -166,6 +170,10 @@ class ControllerReport:
     n_start_unsafe, n_diverged, n_left_grid : int
         Runs in ``X_d`` at ``t = 0``; runs whose state became non-finite; runs that left
         the grid's box (where the policy table is only extrapolated).
+    left_grid_where : list of dict
+        Where those runs first left the box, one entry per axis and side with any:
+        ``{"axis": k, "side": "lo" | "hi", "runs": ..., "unsafe": ...}`` (``unsafe``: how
+        many of those runs entered ``X_d``), most runs first.
     clearance_median, clearance_worst : float or None
         Median and minimum over runs of the per-run smallest signed distance to ``X_d``
         (None without a signed distance).
@@ -192,6 +200,7 @@ class ControllerReport:
     cost_sem: float
     engine: str
     wall_s: float
+    left_grid_where: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -304,8 +313,9 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
         ``cost`` the discounted cost ``(u - r)^T R (u - r)`` (left Riemann sum) with the
         reference
         ``r = nominal`` when ``ref_nominal`` (eq. 26), else ``r = 0``, ``flags`` (unsafe,
-        start unsafe, left the box ``[blo, bhi]`` on a bounded axis, diverged),
-        ``t_unsafe`` and ``final``.
+        start unsafe, where it first left the box ``[blo, bhi]`` on a bounded axis as
+        ``1 +`` the code of :attr:`RunSummary.left_side` or 0, diverged), ``t_unsafe`` and
+        ``final``.
         """
         n = NDIM
         ncorner = NCORNER
@@ -334,7 +344,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
             unsafe = d < 0.0
             flags[i, 1] = 1 if unsafe else 0
             tu = 0.0 if unsafe else -1.0
-            left = False
+            left = -1
             bad = False
             c = 0.0
             wt = 1.0
@@ -427,8 +437,8 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
                         if y >= L:
                             y = 0.0
                         v = blo[a] + y
-                    elif v < blo[a] or v > bhi[a]:
-                        left = True
+                    elif left < 0 and (v < blo[a] or v > bhi[a]):
+                        left = 2 * a + (1 if v > bhi[a] else 0)
                     xs[a] = v
                 if not finite:
                     bad = True
@@ -445,7 +455,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
             clear[i] = dmin
             cost[i] = c
             flags[i, 0] = 1 if (tu >= 0.0 or bad) else 0
-            flags[i, 2] = 1 if left else 0
+            flags[i, 2] = left + 1
             flags[i, 3] = 1 if bad else 0
             t_unsafe[i] = tu
             for a in range(n):
@@ -526,6 +536,32 @@ def outside_grid(x: Array, grid: Grid | None) -> NDArray[np.bool_]:
     return np.asarray(fin & ~grid.contains(np.where(np.isfinite(x), x, 0.0)))
 
 
+def exit_side(x: Array, grid: Grid | None) -> NDArray[np.int64]:
+    """Where each run (column of ``x``) is outside the grid's box: ``2 k`` below
+    ``lo[k]``, ``2 k + 1`` above ``hi[k]`` for the lowest such bounded axis ``k``, ``-1``
+    inside it, not finite, or without a grid (the code of :attr:`RunSummary.left_side`)."""
+    out = np.full(x.shape[1], -1, dtype=np.int64)
+    if grid is None:
+        return out
+    per = np.asarray(grid.periodic, dtype=bool)
+    for k in range(x.shape[0] - 1, -1, -1):  # the lowest axis is written last
+        if per[k]:
+            continue
+        with np.errstate(invalid="ignore"):
+            out[x[k] < grid.lo[k]] = 2 * k
+            out[x[k] > grid.hi[k]] = 2 * k + 1
+    return out
+
+
+def _first_exit(side: NDArray[np.int64], idx: NDArray[np.int64], xn: Array,
+                grid: Grid | None) -> None:
+    """Record, for the runs ``idx`` (states ``xn``) that had not left the box, where they
+    leave it now."""
+    fresh = side[idx] < 0
+    if grid is not None and fresh.any():
+        side[idx[fresh]] = exit_side(xn[:, fresh], grid)
+
+
 class RunJudge:
     """Danger, distance and goal tests of a run, vectorized over runs."""
 
@@ -584,6 +620,7 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
     start = bad.copy()
     t_un = np.where(bad, 0.0, -1.0)
     left = outside_grid(x, grid)
+    side = exit_side(x, grid)
     div = np.zeros(N, dtype=bool)
     goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
     cost = np.zeros(N)
@@ -614,13 +651,14 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
         new = bad & (t_un[idx] < 0)
         t_un[idx[new]] = (k + 1) * dt
         left[idx] |= outside_grid(xn, grid)
+        _first_exit(side, idx, xn, grid)
         if judge.goal_mode == "ever":
             goal[idx] |= judge.at_goal(xn)
     if judge.goal_mode == "final":
         goal = judge.at_goal(x) & ~div
     return RunSummary(clearance=clear, unsafe=(t_un >= 0) | div, start_unsafe=start,
                       left_grid=left, diverged=div, goal=goal, t_unsafe=t_un, cost=cost,
-                      final=x)
+                      final=x, left_side=side)
 
 
 # ---------------------------------------------------------------------- drivers
@@ -828,10 +866,12 @@ def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: Compil
                np.ascontiguousarray(cost.R), cost.reference is not None, float(problem.kappa),
                clear, c, flags, t_un, final)
     div = flags[:, 3] > 0
+    side = exit_side(x, box)  # the runs starting outside the box
+    side = np.where(side >= 0, side, flags[:, 2].astype(np.int64) - 1)
     left = (flags[:, 2] > 0) | outside_grid(x, box)
     return RunSummary(clearance=clear, unsafe=flags[:, 0] > 0, start_unsafe=flags[:, 1] > 0,
                       left_grid=left, diverged=div, goal=goal.at_goal(final) & ~div,
-                      t_unsafe=t_un, cost=c, final=final)
+                      t_unsafe=t_un, cost=c, final=final, left_side=side)
 
 
 def simulate(
@@ -1045,8 +1085,20 @@ def summarize_runs(name: str, r: RunSummary, has_distance: bool, has_goal: bool,
         goal_fraction=float(r.goal.mean()) if has_goal else None,
         mean_cost=float(r.cost.mean()),
         cost_sem=float(r.cost.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0,
-        engine=engine, wall_s=wall,
+        engine=engine, wall_s=wall, left_grid_where=left_grid_where(r),
     )
+
+
+def left_grid_where(r: RunSummary) -> list[dict[str, Any]]:
+    """Where the runs of ``r`` first left the grid's box, per axis and side, most runs
+    first (:attr:`ControllerReport.left_grid_where`)."""
+    out = []
+    for code in np.unique(r.left_side[r.left_side >= 0]):
+        on = r.left_side == code
+        out.append({"axis": int(code // 2), "side": "hi" if code % 2 else "lo",
+                    "runs": int(on.sum()), "unsafe": int((on & r.unsafe).sum())})
+    out.sort(key=lambda e: (-int(e["runs"]), int(e["axis"]), str(e["side"])))
+    return out
 
 
 class VerifyOptions(Protocol):

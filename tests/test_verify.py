@@ -11,7 +11,7 @@ import pytest
 from densafe import ControlAffine, Grid, GridPolicy, QuadraticCost, SafeControlProblem
 from densafe.supply import TruncatedGaussian
 from densafe.systems import acc, dubins
-from densafe.verify import clopper_pearson, simulate, trajectories, verify
+from densafe.verify import clopper_pearson, exit_side, simulate, trajectories, verify
 
 
 def test_clopper_pearson_known_values():
@@ -49,6 +49,61 @@ def test_closed_form_line():
     np.testing.assert_array_equal(r.goal, [True, True, False])
     exact = 0.25 * (1 - math.exp(-prob.kappa * T)) / prob.kappa
     np.testing.assert_allclose(r.cost, exact, rtol=2 * prob.kappa * dt)  # left Riemann sum
+
+
+def test_left_side_names_the_first_exit_in_closed_form():
+    """x' = u on the square [-1, 1]^2 at constant inputs: the first bound each run crosses is
+    known in closed form (the time to each face is its distance over the speed)."""
+    prob = SafeControlProblem(
+        dynamics=ControlAffine.linear(np.zeros((2, 2)), np.eye(2)),
+        cost=QuadraticCost(R=np.eye(2)), kappa=0.5, u_lo=[-5.0, -5.0], u_hi=[5.0, 5.0],
+        danger=lambda x: x[0] > 10.0, supply=TruncatedGaussian([0, 0], [0.01, 0.01],
+                                                               [-0.1, -0.1], [0.1, 0.1]))
+    g = Grid([-1.0, -1.0], [1.0, 1.0], (5, 5))
+    # (start, input, code): axis 1 below lo at 0.5 s before axis 0 above hi at 1 s; axis 0
+    # above hi at 0.5 s (axis 1's hi at 5 s); never; axis 0 below lo at 0.1 s; starting
+    # outside above axis 1's hi; both faces crossed in the same step (lowest axis named)
+    cases = [((0.0, 0.0), (1.0, -2.0), 2), ((0.5, 0.0), (1.0, 0.2), 1),
+             ((0.0, 0.0), (0.0, 0.0), -1), ((-0.9, 0.0), (-1.0, 0.0), 0),
+             ((0.0, 1.5), (0.0, 0.0), 3), ((0.5, 0.5), (1.0, 1.0), 1)]
+    for start, u, code in cases:
+        r = simulate(prob, lambda x, u=u: np.tile(np.array(u)[:, None], (1, x.shape[1])),
+                     np.array(start)[:, None], dt=0.01, horizon=2.0, grid=g)
+        assert r.left_side.tolist() == [code], (start, u)
+        assert r.left_grid.tolist() == [code >= 0]
+    x = np.array([[0.0, 1.2, -1.5, np.nan, 3.0], [0.0, -1.1, 0.0, 0.0, 2.0]])
+    assert exit_side(x, g).tolist() == [-1, 1, 0, -1, 1]
+    assert exit_side(x, None).tolist() == [-1] * 5
+    per = Grid([-1.0, -np.pi], [1.0, np.pi], (5, 8), periodic=[False, True])
+    assert exit_side(np.array([[0.0], [4.0]]), per).tolist() == [-1]  # wraps, never leaves
+
+
+def test_verify_reports_where_runs_left_the_grid():
+    """verify.json's ``left_grid_where`` counts the runs per axis and side, with how many of
+    them were unsafe, and the console warns with the bound to widen."""
+    prob = _line_problem()
+    g = Grid([-2.0], [0.5], (10,))
+    rep = verify(prob, {"u*": lambda x: np.where(x[:1] > 0.0, 1.0, -1.0)},
+                 samples=200, seed=5, dt=0.01, horizon=3.0, grid=g)
+    c = rep["u*"]
+    # x0 > 0 runs right: past hi = 0.5 at 0.5 s - x0, then X_d (x > 1); x0 <= 0 runs left
+    # from x0 >= -0.1 to -2 at t <= 2.0 s < 3 s: every run leaves, on one side or the other
+    right = c.left_grid_where[0] if c.left_grid_where[0]["side"] == "hi" else \
+        c.left_grid_where[1]
+    left = [e for e in c.left_grid_where if e is not right][0]
+    assert c.n_left_grid == 200 and right["runs"] + left["runs"] == 200
+    assert right == {"axis": 0, "side": "hi", "runs": right["runs"], "unsafe": right["runs"]}
+    assert left == {"axis": 0, "side": "lo", "runs": left["runs"], "unsafe": 0}
+    assert c.n_unsafe == right["runs"] and 50 < right["runs"] < 150
+    ver = json.loads(json.dumps(rep.to_dict()))
+    from densafe.report import edge_lines
+
+    line, = edge_lines(ver)
+    assert "200 of 200 runs of u* left the grid's box" in line
+    assert f"axis 0 above hi: {right['runs']} ({right['runs']} unsafe)" in line
+    assert "`grid.hi[0]`" in line and "`grid.lo[0]`" in line
+    assert edge_lines({"controllers": {"u*": {**ver["controllers"]["u*"],
+                                               "n_left_grid": 0}}}) == []
 
 
 def test_verify_counts_and_bound():
@@ -105,7 +160,7 @@ def test_compiled_engine_matches_vectorized():
         b = simulate(prob, c, x0, engine="vectorized", **kw)
         for f in ("clearance", "cost", "final", "t_unsafe"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9)
-        for f in ("unsafe", "start_unsafe", "left_grid", "diverged", "goal"):
+        for f in ("unsafe", "start_unsafe", "left_grid", "diverged", "goal", "left_side"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     assert np.all(simulate(prob, u0, x0, **kw).cost == 0)  # u0 costs nothing (eq. 26)
     with pytest.raises(ValueError, match="compiled"):
@@ -199,8 +254,10 @@ def test_compiled_engine_periodic_two_inputs_matches_vectorized():
         b = simulate(prob, c, x0, engine="vectorized", **kw)
         for f in ("clearance", "cost", "final", "t_unsafe"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9)
-        for f in ("unsafe", "start_unsafe", "left_grid", "diverged"):
+        for f in ("unsafe", "start_unsafe", "left_grid", "diverged", "left_side"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+        np.testing.assert_array_equal(a.left_side >= 0, a.left_grid)
+        assert set(np.unique(a.left_side)) <= {-1, 0, 1, 2, 3}  # never the periodic axis
         assert np.all((a.final[2] >= -np.pi) & (a.final[2] < np.pi))
         assert 0 < a.left_grid.sum() < a.left_grid.size  # some runs leave the box, not all
         assert 0 < a.unsafe.sum() < a.unsafe.size
