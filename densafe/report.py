@@ -263,20 +263,30 @@ def goal_ok(ver: Mapping[str, Any], require_goal: float | None) -> bool:
 
 def edge_lines(ver: Mapping[str, Any]) -> list[str]:
     """The console warnings about runs of u* that left the grid's box (empty when none
-    did): where they first left it, per axis and side, and the bound to widen. Outside the
-    box the policy table is only extrapolated, so the verification's verdict there rests
-    on an input the synthesis never computed."""
+    did): where they first left it, per axis and side, and the bounds to widen (those that
+    some run crossed before it was in ``X_d``). Outside the box the policy table is only
+    extrapolated, so the verification's verdict there rests on an input the synthesis never
+    computed."""
     c = (ver.get("controllers") or {}).get("u*")
     if not c or not c.get("n_left_grid"):
         return []
     where = c.get("left_grid_where") or []
-    parts = [f"axis {e['axis']} {'below lo' if e['side'] == 'lo' else 'above hi'}: "
-             f"{e['runs']} ({e['unsafe']} unsafe)" for e in where]
-    widen = ", ".join(f"`grid.{e['side']}[{e['axis']}]`" for e in where)
-    return [f"warning: {c['n_left_grid']} of {c['n_runs']} runs of u* left the grid's box"
-            + (f" ({'; '.join(parts)})" if parts else "")
-            + ", where the policy table is only extrapolated"
-            + (f": widen {widen}" if widen else "")]
+    parts = []
+    for e in where:
+        note = f"{e['unsafe']} unsafe"
+        if e.get("unsafe_first"):
+            note += f", {e['unsafe_first']} of them in X_d before they left"
+        parts.append(f"axis {e['axis']} {'below lo' if e['side'] == 'lo' else 'above hi'}: "
+                     f"{e['runs']} ({note})")
+    widen = [e for e in where if e["runs"] > e.get("unsafe_first", 0)]
+    line = (f"warning: {c['n_left_grid']} of {c['n_runs']} runs of u* left the grid's box"
+            + (f" ({'; '.join(parts)})" if parts else ""))
+    if widen:
+        line += (", where the policy table is only extrapolated: widen "
+                 + ", ".join(f"`grid.{e['side']}[{e['axis']}]`" for e in widen))
+    elif where:
+        line += ", each after it entered X_d inside the box (the box is not what failed them)"
+    return [line]
 
 
 def liveness_lines(ver: Mapping[str, Any], require_goal: float | None) -> list[str]:

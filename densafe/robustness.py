@@ -436,6 +436,7 @@ class _Record:
         self.t_un = np.where(bad, 0.0, -1.0)
         self.left = outside_grid(x, grid)
         self.side = exit_side(x, grid)
+        self.t_left = np.where(self.side >= 0, 0.0, -1.0)
         self.div = np.zeros(N, dtype=bool)
         self.goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
 
@@ -459,6 +460,7 @@ class _Record:
         fresh = live & (self.side < 0)
         if self.grid is not None and fresh.any():
             self.side[fresh] = exit_side(xn[:, fresh], self.grid)
+            self.t_left[fresh & (self.side >= 0)] = (k + 1) * dt
         if self.judge.goal_mode == "ever":
             self.goal |= live & self.judge.at_goal(xn)
         return xn
@@ -472,7 +474,7 @@ class _Record:
         return RunSummary(clearance=self.clear, unsafe=(self.t_un >= 0) | self.div,
                           start_unsafe=self.start, left_grid=self.left, diverged=self.div,
                           goal=goal, t_unsafe=self.t_un, cost=cost, final=x,
-                          left_side=self.side)
+                          left_side=self.side, t_left=self.t_left)
 
 
 def simulate_perturbed(

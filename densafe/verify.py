@@ -130,6 +130,8 @@ class RunSummary:
     left_side : ndarray of int, shape (N,)
         Where a run first left the grid's box: ``2 k`` below ``lo[k]``, ``2 k + 1`` above
         ``hi[k]`` (the lowest such axis of that state), ``-1`` for runs that never left.
+    t_left : ndarray, shape (N,)
+        When it first left (0: it started outside; -1 if never).
     t_unsafe : ndarray, shape (N,)
         First time in ``X_d`` (-1 if never).
     cost : ndarray, shape (N,)
@@ -148,6 +150,7 @@ class RunSummary:
     cost: Array
     final: Array
     left_side: NDArray[np.int64]
+    t_left: Array
 
     @staticmethod
     def concatenate(parts: list[RunSummary]) -> RunSummary:
@@ -172,8 +175,10 @@ class ControllerReport:
         the grid's box (where the policy table is only extrapolated).
     left_grid_where : list of dict
         Where those runs first left the box, one entry per axis and side with any:
-        ``{"axis": k, "side": "lo" | "hi", "runs": ..., "unsafe": ...}`` (``unsafe``: how
-        many of those runs entered ``X_d``), most runs first.
+        ``{"axis": k, "side": "lo" | "hi", "runs": ..., "unsafe": ..., "unsafe_first":
+        ...}`` (``unsafe``: how many of those runs entered ``X_d``; ``unsafe_first``: how
+        many of them were in ``X_d`` before they left, so that the box is not what failed
+        them), most runs first.
     clearance_median, clearance_worst : float or None
         Median and minimum over runs of the per-run smallest signed distance to ``X_d``
         (None without a signed distance).
@@ -301,7 +306,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
     @numba.njit(error_model="numpy", nogil=True)
     def kernel(rhs, nominal, distance, p, x0, dt, n_steps, table, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
                periodic, commit, gap, blo, bhi, clip, u_lo, u_hi, R, ref_nominal, kappa,
-               clear, cost, flags, t_unsafe, final):
+               clear, cost, flags, t_unsafe, t_left, final):
         """Simulate every column of ``x0`` (n, N) for ``n_steps`` RK4 steps of ``dt``.
 
         The input is the grid table ``table`` (m, nodes) interpolated with the
@@ -314,8 +319,8 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
         reference
         ``r = nominal`` when ``ref_nominal`` (eq. 26), else ``r = 0``, ``flags`` (unsafe,
         start unsafe, where it first left the box ``[blo, bhi]`` on a bounded axis as
-        ``1 +`` the code of :attr:`RunSummary.left_side` or 0, diverged), ``t_unsafe`` and
-        ``final``.
+        ``1 +`` the code of :attr:`RunSummary.left_side` or 0, diverged), ``t_unsafe``,
+        ``t_left`` (when it first left; -1 never) and ``final``.
         """
         n = NDIM
         ncorner = NCORNER
@@ -345,6 +350,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
             flags[i, 1] = 1 if unsafe else 0
             tu = 0.0 if unsafe else -1.0
             left = -1
+            tl = -1.0
             bad = False
             c = 0.0
             wt = 1.0
@@ -439,6 +445,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
                         v = blo[a] + y
                     elif left < 0 and (v < blo[a] or v > bhi[a]):
                         left = 2 * a + (1 if v > bhi[a] else 0)
+                        tl = (k + 1) * dt
                     xs[a] = v
                 if not finite:
                     bad = True
@@ -456,6 +463,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
             cost[i] = c
             flags[i, 0] = 1 if (tu >= 0.0 or bad) else 0
             flags[i, 2] = left + 1
+            t_left[i] = tl
             flags[i, 3] = 1 if bad else 0
             t_unsafe[i] = tu
             for a in range(n):
@@ -553,13 +561,15 @@ def exit_side(x: Array, grid: Grid | None) -> NDArray[np.int64]:
     return out
 
 
-def _first_exit(side: NDArray[np.int64], idx: NDArray[np.int64], xn: Array,
-                grid: Grid | None) -> None:
-    """Record, for the runs ``idx`` (states ``xn``) that had not left the box, where they
-    leave it now."""
+def _first_exit(side: NDArray[np.int64], t_left: Array, idx: NDArray[np.int64], xn: Array,
+                grid: Grid | None, t: float) -> None:
+    """Record, for the runs ``idx`` (states ``xn`` at time ``t``) that had not left the box,
+    where they leave it now."""
     fresh = side[idx] < 0
     if grid is not None and fresh.any():
-        side[idx[fresh]] = exit_side(xn[:, fresh], grid)
+        run = idx[fresh]
+        side[run] = exit_side(xn[:, fresh], grid)
+        t_left[run[side[run] >= 0]] = t
 
 
 class RunJudge:
@@ -621,6 +631,7 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
     t_un = np.where(bad, 0.0, -1.0)
     left = outside_grid(x, grid)
     side = exit_side(x, grid)
+    t_left = np.where(side >= 0, 0.0, -1.0)
     div = np.zeros(N, dtype=bool)
     goal = judge.at_goal(x) if judge.goal_mode == "ever" else np.zeros(N, dtype=bool)
     cost = np.zeros(N)
@@ -651,14 +662,14 @@ def _vectorized(problem: SafeControlProblem, controller: Callable[[Array], Array
         new = bad & (t_un[idx] < 0)
         t_un[idx[new]] = (k + 1) * dt
         left[idx] |= outside_grid(xn, grid)
-        _first_exit(side, idx, xn, grid)
+        _first_exit(side, t_left, idx, xn, grid, (k + 1) * dt)
         if judge.goal_mode == "ever":
             goal[idx] |= judge.at_goal(xn)
     if judge.goal_mode == "final":
         goal = judge.at_goal(x) & ~div
     return RunSummary(clearance=clear, unsafe=(t_un >= 0) | div, start_unsafe=start,
                       left_grid=left, diverged=div, goal=goal, t_unsafe=t_un, cost=cost,
-                      final=x, left_side=side)
+                      final=x, left_side=side, t_left=t_left)
 
 
 # ---------------------------------------------------------------------- drivers
@@ -857,21 +868,22 @@ def _run_compiled(problem: SafeControlProblem, controller: Any, compiled: Compil
     assert isinstance(cost, QuadraticCost)
     clear, c = np.empty(N), np.empty(N)
     flags = np.zeros((N, 4), dtype=np.int8)
-    t_un, final = np.empty(N), np.empty((n, N))
+    t_un, t_left, final = np.empty(N), np.empty(N), np.empty((n, N))
     x = np.ascontiguousarray(wrap_periodic(np.asarray(x0, float), box))
     _mc_kernel(use_grid, compiled.rhs, compiled.nominal, compiled.distance,
                np.ascontiguousarray(compiled.p, dtype=float), x, float(dt), int(n_steps),
                table, lo, dx, shape, strides, per, commit, gap, blo, bhi, bool(clip),
                np.ascontiguousarray(problem.u_lo), np.ascontiguousarray(problem.u_hi),
                np.ascontiguousarray(cost.R), cost.reference is not None, float(problem.kappa),
-               clear, c, flags, t_un, final)
+               clear, c, flags, t_un, t_left, final)
     div = flags[:, 3] > 0
     side = exit_side(x, box)  # the runs starting outside the box
+    t_left = np.where(side >= 0, 0.0, t_left)
     side = np.where(side >= 0, side, flags[:, 2].astype(np.int64) - 1)
     left = (flags[:, 2] > 0) | outside_grid(x, box)
     return RunSummary(clearance=clear, unsafe=flags[:, 0] > 0, start_unsafe=flags[:, 1] > 0,
                       left_grid=left, diverged=div, goal=goal.at_goal(final) & ~div,
-                      t_unsafe=t_un, cost=c, final=final, left_side=side)
+                      t_unsafe=t_un, cost=c, final=final, left_side=side, t_left=t_left)
 
 
 def simulate(
@@ -1095,8 +1107,10 @@ def left_grid_where(r: RunSummary) -> list[dict[str, Any]]:
     out = []
     for code in np.unique(r.left_side[r.left_side >= 0]):
         on = r.left_side == code
+        first = on & r.unsafe & (r.t_unsafe >= 0) & (r.t_unsafe < r.t_left)
         out.append({"axis": int(code // 2), "side": "hi" if code % 2 else "lo",
-                    "runs": int(on.sum()), "unsafe": int((on & r.unsafe).sum())})
+                    "runs": int(on.sum()), "unsafe": int((on & r.unsafe).sum()),
+                    "unsafe_first": int(first.sum())})
     out.sort(key=lambda e: (-int(e["runs"]), int(e["axis"]), str(e["side"])))
     return out
 

@@ -63,14 +63,16 @@ def test_left_side_names_the_first_exit_in_closed_form():
     # (start, input, code): axis 1 below lo at 0.5 s before axis 0 above hi at 1 s; axis 0
     # above hi at 0.5 s (axis 1's hi at 5 s); never; axis 0 below lo at 0.1 s; starting
     # outside above axis 1's hi; both faces crossed in the same step (lowest axis named)
-    cases = [((0.0, 0.0), (1.0, -2.0), 2), ((0.5, 0.0), (1.0, 0.2), 1),
-             ((0.0, 0.0), (0.0, 0.0), -1), ((-0.9, 0.0), (-1.0, 0.0), 0),
-             ((0.0, 1.5), (0.0, 0.0), 3), ((0.5, 0.5), (1.0, 1.0), 1)]
-    for start, u, code in cases:
+    cases = [((0.0, 0.0), (1.0, -2.0), 2, 0.5), ((0.5, 0.0), (1.0, 0.2), 1, 0.5),
+             ((0.0, 0.0), (0.0, 0.0), -1, -1.0), ((-0.9, 0.0), (-1.0, 0.0), 0, 0.1),
+             ((0.0, 1.5), (0.0, 0.0), 3, 0.0), ((0.5, 0.5), (1.0, 1.0), 1, 0.5)]
+    for start, u, code, t in cases:
         r = simulate(prob, lambda x, u=u: np.tile(np.array(u)[:, None], (1, x.shape[1])),
                      np.array(start)[:, None], dt=0.01, horizon=2.0, grid=g)
         assert r.left_side.tolist() == [code], (start, u)
         assert r.left_grid.tolist() == [code >= 0]
+        # the first step past the face: within one step after the crossing
+        assert (r.t_left[0] == t) if t <= 0 else (t - 1e-9 < r.t_left[0] <= t + 0.01 + 1e-9)
     x = np.array([[0.0, 1.2, -1.5, np.nan, 3.0], [0.0, -1.1, 0.0, 0.0, 2.0]])
     assert exit_side(x, g).tolist() == [-1, 1, 0, -1, 1]
     assert exit_side(x, None).tolist() == [-1] * 5
@@ -92,8 +94,10 @@ def test_verify_reports_where_runs_left_the_grid():
         c.left_grid_where[1]
     left = [e for e in c.left_grid_where if e is not right][0]
     assert c.n_left_grid == 200 and right["runs"] + left["runs"] == 200
-    assert right == {"axis": 0, "side": "hi", "runs": right["runs"], "unsafe": right["runs"]}
-    assert left == {"axis": 0, "side": "lo", "runs": left["runs"], "unsafe": 0}
+    assert right == {"axis": 0, "side": "hi", "runs": right["runs"], "unsafe": right["runs"],
+                     "unsafe_first": 0}  # past hi = 0.5 before X_d (x > 1)
+    assert left == {"axis": 0, "side": "lo", "runs": left["runs"], "unsafe": 0,
+                    "unsafe_first": 0}
     assert c.n_unsafe == right["runs"] and 50 < right["runs"] < 150
     ver = json.loads(json.dumps(rep.to_dict()))
     from densafe.report import edge_lines
@@ -104,6 +108,14 @@ def test_verify_reports_where_runs_left_the_grid():
     assert "`grid.hi[0]`" in line and "`grid.lo[0]`" in line
     assert edge_lines({"controllers": {"u*": {**ver["controllers"]["u*"],
                                                "n_left_grid": 0}}}) == []
+    # with hi = 1.5 beyond X_d's edge x = 1 the runs going right are in X_d first: the box
+    # did not fail them, and the warning says so instead of asking to widen it
+    rep = verify(prob, {"u*": lambda x: np.ones((1, x.shape[1]))}, samples=50, seed=5,
+                 dt=0.01, horizon=3.0, grid=Grid([-2.0], [1.5], (10,)))
+    assert rep["u*"].left_grid_where == [{"axis": 0, "side": "hi", "runs": 50, "unsafe": 50,
+                                          "unsafe_first": 50}]
+    line, = edge_lines(rep.to_dict())
+    assert "50 of them in X_d before they left" in line and "widen" not in line
 
 
 def test_verify_counts_and_bound():
@@ -158,7 +170,7 @@ def test_compiled_engine_matches_vectorized():
     for c in (pol, u0):
         a = simulate(prob, c, x0, engine="compiled", **kw)
         b = simulate(prob, c, x0, engine="vectorized", **kw)
-        for f in ("clearance", "cost", "final", "t_unsafe"):
+        for f in ("clearance", "cost", "final", "t_unsafe", "t_left"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9)
         for f in ("unsafe", "start_unsafe", "left_grid", "diverged", "goal", "left_side"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
@@ -252,7 +264,7 @@ def test_compiled_engine_periodic_two_inputs_matches_vectorized():
     for c in (pol, u0):
         a = simulate(prob, c, x0, engine="compiled", **kw)
         b = simulate(prob, c, x0, engine="vectorized", **kw)
-        for f in ("clearance", "cost", "final", "t_unsafe"):
+        for f in ("clearance", "cost", "final", "t_unsafe", "t_left"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9)
         for f in ("unsafe", "start_unsafe", "left_grid", "diverged", "left_side"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
