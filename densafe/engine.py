@@ -430,7 +430,7 @@ class DensityMethod:
     def fingerprint_options(self) -> dict[str, Any]:
         """The options that change the iterates, for the checkpoint's fingerprint."""
         return {k: v for k, v in self.options.items()
-                if k not in ("danger", "compiled", "running_cost")}
+                if k not in ("danger", "compiled", "running_cost", "danger_distance")}
 
     #: options whose change on resume restarts the search from the checkpoint's sigma
     estimator_keys: ClassVar[tuple[str, ...]] = ()
@@ -485,6 +485,12 @@ class KdeMethod(DensityMethod):
         o.setdefault("rng", seed)
         o.setdefault("danger", problem.danger)
         o.setdefault("running_cost", problem.cost)
+        dist = getattr(o.get("compiled"), "distance", None)
+        if o["danger"] is problem.danger and dist is not None and hasattr(dist, "py_func"):
+            # the system's compiled distance: negative exactly in X_d (problem.danger, as
+            # the verification judges it), so the rollout kernel runs the danger test and
+            # the KDE's scatter itself (density_kde's `danger_distance`)
+            o.setdefault("danger_distance", dist)
 
     def penalty_reach(self, grid: Grid) -> Array | None:
         h = self.options.get("bandwidth")

@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from densafe._jitcache import cached
+from densafe.density.kde import deposit
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid, cell_corners, corner_sum, off_lattice
 from densafe.integrators import euler_step, rk4_stage, rk4_step, rk4_update
@@ -247,16 +248,24 @@ def _threads(N: int) -> int:
     return max(1, min(thread_count(PARALLEL), N // TASK_TRAJECTORIES))
 
 
-def _make_fused(ndim: int, euler_method: bool) -> Any:
+def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
     """The fused kernel with the state dimension a compile-time constant
-    and the number of stages compile-time constants (its small loops then unroll)."""
+    and the number of stages compile-time constants (its small loops then unroll).
+
+    ``kde=True`` compiles the same kernel with the KDE's work done as the trajectory runs
+    (:class:`FusedKde`: the danger test by a compiled distance at every substep, the
+    samples scattered onto the density grid, the sampling-interval check and the masses
+    outside the box at every interval end); with ``kde=False`` those branches are pruned
+    at compile time (``dist`` and ``kx`` are then omitted)."""
     NDIM = ndim
     NCORNER = 1 << ndim
     NSTAGE = 1 if euler_method else 4
+    KDE = bool(kde)
 
     @numba.njit(error_model="numpy", nogil=True)
     def kernel(rhs, p, X, s0, nsub, substeps, h, table, lo, dx, shape, strides, per, blo,  # type: ignore[no-untyped-def]
-               bhi, mode, wrap_on, wlo, wL, wper, every, out, bad, ostep, ostate, i0, i1):
+               bhi, mode, wrap_on, wlo, wL, wper, every, out, bad, ostep, ostate, i0, i1,
+               dist=None, kx=None):
         """Advance the columns ``i0 .. i1 - 1`` of ``X`` (n, N) by ``nsub`` substeps of
         RK4/Euler, in place, one trajectory after the other (without the GIL: threads may
         run it on disjoint column ranges at once).
@@ -274,6 +283,17 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
         ``g % every == 0``; at every sampling-interval end (``g % substeps == 0``) a non-finite
         state stops the trajectory and sets ``bad[i] = g``. Trajectory ``i`` reads and
         writes only its own slots, so ranges may run in any order, on any thread.
+
+        With ``KDE`` (``kx``: :meth:`FusedKde.kernel_args`), the states are written to
+        ``out`` only when ``rec``; at every substep ``dist(x, p) < 0`` (when ``dang``)
+        marks the trajectory as in danger (``entered``, ``first``: the time, as the numpy
+        test computes it); at every interval end ``j`` the sample ``x`` of mass
+        ``tw[i] m[j]`` is deposited on ``tout`` (:func:`densafe.density.kde.deposit`, its
+        outflow added to ``gacc[0]``), its masses below/above the box to ``omass``/``ofar``,
+        and a step ``|x - x_prev|`` longer than ``hlim`` on an axis with an end near the box
+        is recorded in ``vj``/``vk``/``vm`` (its first per trajectory). ``s0 == 0`` also
+        deposits the initial state (``j = 0``). Only the group's own table and
+        accumulators are written: tasks on other tables may run at once.
         """
         n = NDIM
         m = table.shape[0]
@@ -293,9 +313,40 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
         hh = 0.5 * h
         h6 = h / 6.0
         nstage = NSTAGE
+        if KDE:
+            (dang, entered, first, t_s, klo, kdx, kshape, kstrides, kper, kh, masses, tw,
+             tout, gacc, omass, ofar, khi, near_lo, near_hi, hlim, period, vj, vk, vm,
+             rec) = kx
+            Lk = 1
+            for a in range(n):
+                La = int(2.0 * kh[a] / kdx[a]) + 3
+                if La > Lk:
+                    Lk = La
+            wbuf = np.zeros((n, Lk))
+            ibuf = np.zeros((n, Lk), np.int64)
+            cnt = np.zeros(n, np.int64)
+            idx = np.zeros(max(n - 2, 0) + 1, np.int64)
+            pw = np.empty(max(n - 2, 0) + 1)
+            poff = np.empty(max(n - 2, 0) + 1, np.int64)
+            prev = np.empty(n)
         for i in range(i0, i1):
             for a in range(n):
                 x[a] = X[a, i]
+            if KDE:
+                for a in range(n):
+                    prev[a] = x[a]
+                if s0 == 0:  # the sample at t = 0 (its danger test is the caller's)
+                    wj = tw[i] * masses[0]
+                    gacc[0] += deposit(x, wj, klo, kdx, kshape, kstrides, kper, kh, True,
+                                       tout, wbuf, ibuf, cnt, idx, pw, poff)
+                    for a in range(n):
+                        if not kper[a]:
+                            if x[a] < klo[a]:
+                                omass[a, 0] += wj
+                                ofar[a, 0] = min(ofar[a, 0], x[a])
+                            if x[a] > khi[a]:
+                                omass[a, 1] += wj
+                                ofar[a, 1] = max(ofar[a, 1], x[a])
             stopped = False
             for s in range(1, nsub + 1):
                 for st in range(nstage):
@@ -356,6 +407,10 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                             y = (x[a] - wlo[a]) % wL[a]
                             x[a] = wlo[a] + (0.0 if y >= wL[a] else y)
                 g = s0 + s
+                if KDE:
+                    if dang and not entered[i] and dist(x, p) < 0.0:
+                        entered[i] = True
+                        first[i] = ((g - 1) // substeps) * t_s + ((g - 1) % substeps + 1) * h
                 if g % substeps == 0:
                     ok = True
                     for a in range(n):
@@ -364,7 +419,39 @@ def _make_fused(ndim: int, euler_method: bool) -> Any:
                     if not ok:
                         bad[i] = g
                         break
-                if g % every == 0:
+                    if KDE:
+                        j = g // substeps
+                        near1 = True
+                        near0 = True
+                        for a in range(n):
+                            if not (near_lo[a] <= x[a] <= near_hi[a]):
+                                near1 = False
+                            if not (near_lo[a] <= prev[a] <= near_hi[a]):
+                                near0 = False
+                        if (near0 or near1) and vj[i] < 0:
+                            for a in range(n):
+                                d = x[a] - prev[a]
+                                if kper[a]:
+                                    d = d - period[a] * np.rint(d / period[a])
+                                d = abs(d)
+                                if d > hlim[a]:
+                                    vj[i] = j - 1
+                                    vk[i] = a
+                                    vm[i] = d
+                                    break
+                        wj = tw[i] * masses[j]
+                        gacc[0] += deposit(x, wj, klo, kdx, kshape, kstrides, kper, kh, True,
+                                           tout, wbuf, ibuf, cnt, idx, pw, poff)
+                        for a in range(n):
+                            prev[a] = x[a]
+                            if not kper[a]:
+                                if x[a] < klo[a]:
+                                    omass[a, 0] += wj
+                                    ofar[a, 0] = min(ofar[a, 0], x[a])
+                                if x[a] > khi[a]:
+                                    omass[a, 1] += wj
+                                    ofar[a, 1] = max(ofar[a, 1], x[a])
+                if (not KDE or rec) and g % every == 0:
                     r = s // every - 1
                     for a in range(n):
                         out[a, i, r] = x[a]  # (n, N, K): a trajectory's run is contiguous
@@ -402,6 +489,115 @@ def _fused(euler: bool, *args: Any) -> Array | None:
         ntask = min(4 * T, N // TASK_TRAJECTORIES)
         cut = [N * j // ntask for j in range(ntask + 1)]
         run_tasks(lambda j: kernel(*args, ostep, ostate, cut[j], cut[j + 1]), ntask, T)
+    hit = np.flatnonzero(ostep >= 0)
+    return ostate[:, hit[0]].copy() if hit.size else None
+
+
+#: Trajectory groups of the fused rollout-and-scatter kernel (:class:`FusedKde`): each
+#: group deposits on its own copy of the density, and the copies are added in group order
+#: at the end, so the result does not depend on the thread count (at most this many
+#: threads share the work).
+KDE_GROUPS = 4
+_KDE_KERNELS: dict[tuple[int, bool], Any] = {}
+
+
+@numba.njit(cache=True)
+def _no_distance(x, p):  # type: ignore[no-untyped-def]
+    return 1.0
+
+
+class FusedKde:
+    """The KDE's work done inside the compiled rollout kernel, as each trajectory runs.
+
+    Made by :func:`densafe.density.density_kde` for the compiled engine; :meth:`_Stepper.
+    advance_kde` runs the kernel with it. Every sampled state ``x_ij`` (interval ends,
+    ``j = 0..M``) of mass ``tw_i m_j`` is scattered with the lattice-normalized
+    Epanechnikov kernel (:func:`densafe.density.kde.deposit`, the arithmetic of
+    :func:`~densafe.density.kde.kde_scatter`), its mass outside the box on a bounded axis
+    is summed, and the recorded step is checked against the bandwidth (the test of
+    :func:`~densafe.density.check_sampling_interval`); with ``dist`` the danger test
+    ``dist(x, p) < 0`` runs at every substep. The samples are never stored (unless
+    ``record``: a caller that needs them, e.g. for a running cost, gets each block).
+
+    Trajectories are cut into :data:`KDE_GROUPS` groups, each with its own density table
+    (the first is the caller's field) and accumulators; :meth:`reduce` adds them in group
+    order. The sums differ from :func:`kde_scatter`'s sample order only by rounding.
+
+    Parameters
+    ----------
+    grid : Grid
+        The density's grid.
+    h : ndarray, shape (n,)
+        Bandwidth (checked by the caller).
+    masses : ndarray, shape (M + 1,)
+        ``m_j`` of eq. (21).
+    rho : ndarray, shape ``grid.shape``
+        The caller's density field, C-contiguous float64 (group 0's table).
+    dist : njit function or None
+        ``dist(x, p) -> float``, negative exactly in the danger set of the stepper's
+        ``danger`` (``danger(x) == dist(x, p) < 0``), with the compiled system's ``p``.
+    record : bool
+        Also hand back the states at the interval ends.
+    """
+
+    def __init__(self, grid: Grid, h: Array, masses: Array, rho: Array, dist: Any,
+                 record: bool) -> None:
+        n = grid.ndim
+        G = KDE_GROUPS
+        check_memory(8.0 * (G - 1) * grid.size,
+                     f"density_kde: {G - 1} more density tables of {grid.size} nodes "
+                     "(one per trajectory group of the fused kernel)")
+        lo, dx, shape, strides, per = grid.kernel_constants()
+        self.grid, self.h, self.masses, self.dist, self.record = grid, h, masses, dist, record
+        self.kc = (lo, dx, shape, strides, per, np.ascontiguousarray(h, dtype=float))
+        self.hi = np.asarray(grid.hi, dtype=float)
+        self.near = (np.where(per, -np.inf, lo - h), np.where(per, np.inf, self.hi + h))
+        self.hlim = np.asarray(h, dtype=float) * (1.0 + 1e-12)
+        self.period = np.where(per, np.asarray(grid.period, dtype=float), 1.0)
+        self.tables = [rho.reshape(-1)] + [np.zeros(grid.size) for _ in range(G - 1)]
+        self.gacc = np.zeros((G, 1))
+        self.omass = np.zeros((G, n, 2))
+        self.ofar = np.stack([np.full((G, n), np.inf), np.full((G, n), -np.inf)], axis=2)
+
+    def reduce(self) -> tuple[float, Array, Array]:
+        """Add the groups' tables to the first (the caller's field), in group order, and
+        return the outflow, the masses outside the box ``(n, 2)`` and the farthest
+        coordinates ``(n, 2)`` (below ``lo``: min, above ``hi``: max)."""
+        for t in self.tables[1:]:
+            self.tables[0] += t
+            t[:] = 0.0
+        outflow = 0.0
+        mass = np.zeros(self.omass.shape[1:])
+        for g in range(self.gacc.shape[0]):
+            outflow += float(self.gacc[g, 0])
+            mass += self.omass[g]
+        far = np.stack([self.ofar[:, :, 0].min(axis=0), self.ofar[:, :, 1].max(axis=0)], axis=1)
+        self.gacc[:] = 0.0
+        self.omass[:] = 0.0
+        self.ofar[:, :, 0] = np.inf
+        self.ofar[:, :, 1] = -np.inf
+        return outflow, mass, far
+
+
+def _fused_kde(euler: bool, args: tuple[Any, ...], dist: Any,
+               kx: Callable[[int], tuple[Any, ...]]) -> Array | None:
+    """:func:`_fused` for the KDE kernel: group ``g`` of :data:`KDE_GROUPS` (the columns
+    ``N g // G .. N (g + 1) // G - 1``) runs with ``kx(g)``, the groups on up to
+    :data:`KDE_GROUPS` threads; each group writes only its own table."""
+    X = args[2]
+    key = (int(X.shape[0]), bool(euler))
+    if key not in _KDE_KERNELS:
+        _KDE_KERNELS[key] = _make_fused(key[0], key[1], kde=True)
+    kernel = _KDE_KERNELS[key]
+    N = int(X.shape[1])
+    ostep = np.full(N, -1, dtype=np.int64)
+    ostate = np.empty((int(X.shape[0]), N))
+    G = KDE_GROUPS
+    cut = [N * g // G for g in range(G + 1)]
+    T = max(1, min(thread_count(PARALLEL), G, N // TASK_TRAJECTORIES))
+    if T > 1:
+        kernel(*args, ostep, ostate, 0, 0, dist, kx(0))  # compile here, not in a worker
+    run_tasks(lambda g: kernel(*args, ostep, ostate, cut[g], cut[g + 1], dist, kx(g)), G, T)
     hit = np.flatnonzero(ostep >= 0)
     return ostate[:, hit[0]].copy() if hit.size else None
 
@@ -499,16 +695,20 @@ class _Stepper:
             self.wk = (True, np.ascontiguousarray(wg.lo), np.where(wg.periodic, wg.hi - wg.lo,
                        1.0), np.asarray(wg.periodic, dtype=np.bool_))
 
-    def _run_kernel(self, nsub: int, every: int, out: Array) -> None:
+    def _run_kernel(self, nsub: int, every: int, out: Array,
+                    kde: tuple[Any, Callable[[int], tuple[Any, ...]]] | None = None) -> None:
         bad = np.full(self.N, -1, dtype=np.int64)
         table, lo, dx, shape, strides, per = self.kc
         wrap_on, wlo, wL, wper = self.wk
         s0 = self.j * self.substeps + self._sub
+        args = (self.rhs, self.p, self.x, s0, nsub, self.substeps, self.h, table, lo, dx,
+                shape, strides, per, self.pbounds[0], self.pbounds[1], self.mode, wrap_on,
+                wlo, wL, wper, every, out, bad)
         try:
-            bad_state = _fused(self.method == "euler", self.rhs, self.p, self.x, s0, nsub,
-                               self.substeps, self.h, table, lo, dx, shape, strides, per,
-                               self.pbounds[0], self.pbounds[1], self.mode, wrap_on, wlo, wL,
-                               wper, every, out, bad)
+            if kde is None:
+                bad_state = _fused(self.method == "euler", *args)
+            else:
+                bad_state = _fused_kde(self.method == "euler", args, kde[0], kde[1])
         except numba.core.errors.TypingError as err:
             raise InvalidArgumentType(
                 "`compiled` rhs could not be called as rhs(x (n,), u (m,), p, out (n,)): "
@@ -632,6 +832,59 @@ class _Stepper:
             self._advance_numpy(k, out)
         self.j += k
         return out
+
+    def advance_kde(self, k: int, fk: FusedKde, tw: Array) -> Array | None:
+        """Advance the compiled engine ``k`` sampling intervals with the KDE's work fused
+        into the kernel (:class:`FusedKde`); return the states at the interval ends
+        ``(k, n, N)`` when ``fk.record`` (a reused buffer), else None.
+
+        ``tw`` (N,) are the trajectories' relative weights. The stepper's ``danger``
+        must equal ``fk.dist(x, p) < 0`` (or be None). Raises ValueError naming ``t_s``
+        when a recorded step near the grid is longer than the bandwidth (the message of
+        :func:`~densafe.density.check_sampling_interval`).
+        """
+        if self.engine != "compiled":
+            raise InvalidInput("advance_kde needs the compiled engine")
+        n, N = self.n, self.N
+        if fk.record:
+            if self.cbuf.shape[2] != k:
+                self.cbuf = np.empty((n, N, k))
+            out = self.cbuf
+        else:
+            out = np.empty((n, N, 0))
+        vj = np.full(N, -1, dtype=np.int64)
+        vk = np.zeros(N, dtype=np.int64)
+        vm = np.zeros(N)
+        dang = self.danger is not None and fk.dist is not None
+        entered = self.entered if self.entered is not None else np.zeros(N, dtype=bool)
+        first = self.first if self.first is not None else np.full(N, np.inf)
+        dist = fk.dist if dang else _no_distance
+        lo, dx, shape, strides, per, h = fk.kc
+        twc = np.ascontiguousarray(tw, dtype=float)
+        if twc.shape != (N,):
+            raise InvalidInput(f"`tw` must have shape ({N},), got {twc.shape}")
+
+        def kx(g: int) -> tuple[Any, ...]:
+            return (dang, entered, first, self.t_s, lo, dx, shape, strides, per, h,
+                    fk.masses, twc, fk.tables[g], fk.gacc[g], fk.omass[g], fk.ofar[g], fk.hi,
+                    fk.near[0], fk.near[1], fk.hlim, fk.period, vj, vk, vm, bool(fk.record))
+
+        self._sub = 0
+        self._run_kernel(k * self.substeps, self.substeps, out, kde=(dist, kx))
+        self.j += k
+        hit = np.flatnonzero(vj >= 0)
+        if hit.size:
+            i = int(hit[np.argmin(vj[hit])])
+            j, a, m = int(vj[i]), int(vk[i]), float(vm[i])
+            raise InvalidInput(
+                f"`t_s` = {self.t_s:g} is too coarse for the KDE bandwidth: trajectory "
+                f"{i + self.offset} moves {m:.4g} on axis {a} in one recorded step "
+                f"(t = {j * self.t_s:g} to {(j + 1) * self.t_s:g}), more "
+                f"than the kernel half-width h = {fk.h[a]:.4g} (max|F| t_s > h), so its "
+                f"samples skip nodes; use t_s <= {self.t_s * fk.h[a] / m:.3g} or a wider "
+                "`bandwidth`"
+            )
+        return out.transpose(2, 0, 1) if fk.record else None
 
     def block(self, remaining: int) -> int:
         """Intervals per :meth:`advance` call: :data:`BLOCK_STEPS`, and

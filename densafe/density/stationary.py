@@ -37,6 +37,7 @@ from densafe.density.kde import (
 )
 from densafe.density.result import DensityError, DensityResult, MassCheck
 from densafe.density.rollout import (
+    FusedKde,
     _check_callables,
     _Stepper,
     closed_loop,
@@ -156,6 +157,7 @@ def density_kde(
     engine: str = "auto",
     progress: bool = False,
     running_cost: Callable[[Array, Array], Array] | None = None,
+    danger_distance: Any = None,
 ) -> DensityResult:
     """``rho_s`` by kernel density estimation of simulated trajectories (eqs. 21-23).
 
@@ -223,6 +225,18 @@ def density_kde(
         ``sum_ij m_ij C(x_ij, u(x_ij))`` over the samples (eq. 21 masses): the Monte Carlo
         estimate of the closed loop's discounted cost ``Phi_+ E[int e^{-kappa t} C dt]``
         (the trapezoid rule in time), from the same trajectories as the density.
+    danger_distance : njit function, optional
+        ``danger`` as a compiled signed distance ``d(x (n,), p) -> float``, negative
+        exactly where ``danger`` is true, taking the parameter vector ``p`` of
+        ``compiled`` (a :class:`~densafe.verify.CompiledSystem`'s ``distance``). With the
+        compiled engine and a bandwidth, the rollout kernel then does the KDE's work as
+        each trajectory runs (:class:`densafe.density.rollout.FusedKde`): the danger test
+        at every substep, the scatter of every sample, the sampling-interval check and the
+        masses outside the box, so no sample is stored (with ``running_cost`` the states
+        of one block are, for the cost). The density, outflow and cost then equal the
+        unfused path's to rounding (the additions in another order), the danger counts and
+        times exactly. Without it (or without ``danger``) the same fusion applies when
+        ``danger`` is None.
 
     Returns
     -------
@@ -240,6 +254,12 @@ def density_kde(
     """
     kappa = _check_common(supply, kappa, grid.ndim)
     f = _kde_closed_loop(dynamics, policy, compiled, step, method, danger)
+    if danger_distance is not None:
+        if danger is None or compiled is None:
+            raise InvalidArgumentType("`danger_distance` needs `danger` and `compiled`")
+        if not hasattr(danger_distance, "py_func"):
+            raise InvalidArgumentType(
+                "`danger_distance` must be a @numba.njit function d(x (n,), p) -> float")
     M, substeps = _kde_steps(kappa, t_s, horizon_tol, n_steps, substeps, step is not None)
     n = grid.ndim
     check_memory(16.0 * grid.size, f"density_kde: the density on {grid.size} grid nodes")
@@ -265,10 +285,12 @@ def density_kde(
     if running_cost is not None and (policy is None or not callable(running_cost)):
         raise InvalidArgumentType("`running_cost` must be a callable C(x, u) and needs a `policy`")
     job = _KdeJob(grid, f, step, supply.total, kappa, t_s, M, substeps, method, wrap, danger,
-                  engine, N, B, policy if running_cost is not None else None, running_cost)
+                  engine, N, B, policy if running_cost is not None else None, running_cost,
+                  danger_distance)
     rho = np.zeros(grid.shape)
     h, outflow, n_danger, offenders, mode = _kde_chunks(job, it, X0, tw, h, rho,
                                                         max_chunk_bytes)
+    outflow += job.finish()
     expected = supply.total / kappa
     deposited = float(job.mass_sum(tw))  # = Phi_+ captured / kappa
     captured = float(kappa * deposited / supply.total)
@@ -281,6 +303,7 @@ def density_kde(
         "bandwidth": h, "n_steps": M, "t_s": t_s, "n_trajectories": N, "chunk": chunk,
         "block": B, "outflow": outflow, "outflow_fraction": outflow / deposited,
         "engine": job.engine, "streaming": mode, "outside": job.outside_summary(),
+        "fused": job.fused_chunks,
     }
     if running_cost is not None:
         info["cost"] = job.cost
@@ -409,11 +432,14 @@ class _KdeJob:
     def __init__(self, grid: Grid, f: Callable[[Array], Array] | None, step: Any,
                  total: float, kappa: float, t_s: float, M: int, substeps: int, method: str,
                  wrap: Any, danger: Any, engine: str, N: int, B: int, policy: Any = None,
-                 running_cost: Any = None) -> None:
+                 running_cost: Any = None, distance: Any = None) -> None:
         self.grid, self.f, self.step, self.total, self.kappa = grid, f, step, total, kappa
         self.t_s, self.M, self.substeps, self.method = t_s, M, substeps, method
         self.wrap, self.danger, self.engine, self.N, self.B = wrap, danger, engine, N, B
         self.policy, self.running_cost = policy, running_cost
+        self.distance = distance
+        self.fused: FusedKde | None = None
+        self.fused_chunks = 0
         self.t_sim = self.t_kde = 0.0
         self.cost = 0.0
         n = grid.ndim
@@ -423,6 +449,11 @@ class _KdeJob:
 
     def extras(self, samples: Array, weights: Array) -> None:
         """The sample cost and the samples outside the box, of one scattered block."""
+        self.outside(samples, weights)
+        self.add_cost(samples, weights)
+
+    def outside(self, samples: Array, weights: Array) -> None:
+        """Add the masses of ``samples`` outside the box, per bounded axis and side."""
         g = self.grid
         for k in range(g.ndim):
             if g.periodic[k]:
@@ -435,6 +466,9 @@ class _KdeJob:
             if above.any():
                 self._out_mass[k, 1] += float(weights[above].sum())
                 self._out_far[k, 1] = max(self._out_far[k, 1], float(xk[above].max()))
+
+    def add_cost(self, samples: Array, weights: Array) -> None:
+        """Add ``sum m C(x, u(x))`` of the samples (with a ``running_cost``)."""
         if self.running_cost is not None:
             u = np.asarray(self.policy(samples), dtype=float)
             c = np.asarray(self.running_cost(samples, u), dtype=float).reshape(-1)
@@ -487,8 +521,55 @@ class _KdeJob:
             prev = blk[-1].copy()
             yield j0, states
 
+    def can_fuse(self, sim: _Stepper) -> bool:
+        """Whether the compiled kernel can do this chunk's KDE work (:class:`FusedKde`)."""
+        return (sim.engine == "compiled" and self.M > 0
+                and (self.danger is None or self.distance is not None))
+
+    def finish(self) -> float:
+        """Add the fused chunks' tables to the density and their outside masses to the
+        record; return their outflow (0 when no chunk was fused)."""
+        if self.fused is None:
+            return 0.0
+        outflow, mass, far = self.fused.reduce()
+        self._out_mass += mass
+        self._out_far[:, 0] = np.minimum(self._out_far[:, 0], far[:, 0])
+        self._out_far[:, 1] = np.maximum(self._out_far[:, 1], far[:, 1])
+        return outflow
+
+    def stream_fused(self, sim: _Stepper, tw: Array, h: Array, rho: Array) -> None:
+        """One chunk through the fused kernel: its samples go onto the groups' tables."""
+        if self.fused is None or not np.array_equal(self.fused.h, h):
+            if self.fused is not None:
+                raise InvalidInput("density_kde: the bandwidth changed between chunks")
+            self.fused = FusedKde(self.grid, h, self.masses(0, self.M + 1), rho,
+                                  self.distance if self.danger is not None else None,
+                                  record=self.running_cost is not None)
+        fk = self.fused
+        self.fused_chunks += 1
+        if self.running_cost is not None:
+            tk = time.perf_counter()
+            self.add_cost(sim.x, tw * self.masses(0, 1)[0])
+            self.t_kde += time.perf_counter() - tk
+        while sim.j < self.M:
+            check_interrupt()
+            j0 = sim.j
+            k = min(self.B, self.M - j0)
+            ts = time.perf_counter()
+            blk = sim.advance_kde(k, fk, tw)
+            self.t_sim += time.perf_counter() - ts
+            if blk is not None:
+                tk = time.perf_counter()
+                samples = np.ascontiguousarray(blk.transpose(1, 2, 0)).reshape(self.grid.ndim, -1)
+                weights = np.outer(tw, self.masses(j0 + 1, j0 + 1 + k)).ravel()
+                self.add_cost(samples, weights)
+                self.t_kde += time.perf_counter() - tk
+
     def stream(self, x0: Array, tw: Array, a: int, h: Array, rho: Array) -> tuple[float, Any]:
         sim = self.stepper(x0, a)
+        if self.can_fuse(sim):
+            self.stream_fused(sim, tw, h, rho)
+            return 0.0, sim
         outflow = 0.0
         for j0, states in self.blocks(sim):
             check_interrupt()
