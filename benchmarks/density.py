@@ -22,6 +22,11 @@
 trajectories x 2500 steps (only the final state recorded), and a streamed ``density_kde``
 of 10^5 trajectories x 250 steps on the 148176-node grid, each with its time and the peak
 RSS.
+``--fused`` (issue 20, item 1): ``density_kde`` of 4000 Segway trajectories x 2500 steps
+(10^7 samples) onto the 148176-node grid with the Segway's danger test and a running cost,
+the KDE fused into the rollout kernel (``danger_distance=``) against the unfused path
+(rollout with the numpy danger test, then ``kde_scatter``), alternating in one process;
+densities equal to 1e-12, danger counts, times and starts exactly, or the run fails.
 The machine is shared: medians of ``--repeats`` for the small cases, one run for the big.
 """
 
@@ -150,6 +155,59 @@ def big() -> None:
           f"mass {rho.sum() * G.cell_volume:.6f}")
 
 
+def fused(repeats: int) -> None:
+    """The KDE fused into the compiled rollout against the unfused path (``--fused``)."""
+    from densafe.systems.segway import Params, danger, paper_supply
+
+    F, _ = segway_F()
+    pol = policy()
+    comp = segway_compiled()
+    par = Params()
+    Gs = Grid([-2.1, -0.6, -0.4, -1.5], [2.1, 2.0, 0.4, 1.5], (49, 14, 18, 12))
+    N, M, t_s = 4000, 2500, 0.004
+
+    def cost(x, u):  # type: ignore[no-untyped-def]
+        return (x[0] - 1.0) ** 2 + 0.01 * u[0] ** 2
+
+    kw = dict(n_trajectories=N, t_s=t_s, rng=0, n_steps=M, compiled=comp,
+              bandwidth=1.5 * Gs.spacing, danger=danger(par), running_cost=cost)
+    cases = {"unfused": {}, "fused": {"danger_distance": comp.distance}}
+    for extra in cases.values():  # compile
+        density_kde(Gs, F, pol, paper_supply(), 0.5, **(kw | {"n_trajectories": 64,
+                                                            "n_steps": 10} | extra))
+    res: dict[str, object] = {}
+    ws: dict[str, list[float]] = {k: [] for k in cases}
+    cs: dict[str, list[float]] = {k: [] for k in cases}
+    for _ in range(repeats):
+        for name, extra in cases.items():
+            w, c = time.perf_counter(), time.process_time()
+            res[name] = density_kde(Gs, F, pol, paper_supply(), 0.5, **(kw | extra))
+            ws[name].append(time.perf_counter() - w)
+            cs[name].append(time.process_time() - c)
+    a, b = res["unfused"], res["fused"]
+    scale = float(np.abs(a.density).max())  # type: ignore[attr-defined]
+    dev = float(np.abs(b.density - a.density).max()) / scale  # type: ignore[attr-defined]
+    same = (a.info["danger_trajectories"] == b.info["danger_trajectories"]  # type: ignore[attr-defined]
+            and a.info["danger_starts"] == b.info["danger_starts"]  # type: ignore[attr-defined]
+            and a.n_danger_trajectories == b.n_danger_trajectories)  # type: ignore[attr-defined]
+    if not (dev <= 1e-12 and same):
+        raise SystemExit(f"fused and unfused KDE disagree: density {dev:.3g}, danger {same}")
+    print(f"threads {numba.get_num_threads()}; density_kde {N} Segway trajectories x {M} "
+          f"steps ({N * (M + 1):.3g} samples) -> {Gs.size} nodes, danger test and running "
+          f"cost; medians of {repeats}, alternating")
+    for name in cases:
+        print(f"  {name:8s} wall {statistics.median(ws[name]):7.2f} s  "
+              f"cpu {statistics.median(cs[name]):7.2f} s  (all: "
+              f"{', '.join(f'{t:.2f}' for t in ws[name])})")
+    mw = {k: statistics.median(v) for k, v in ws.items()}
+    mc = {k: statistics.median(v) for k, v in cs.items()}
+    print(f"  unfused / fused: {mw['unfused'] / mw['fused']:.2f}x "
+          f"wall, {mc['unfused'] / mc['fused']:.2f}x cpu; "
+          f"density max rel. difference {dev:.2g}; danger trajectories "
+          f"{b.n_danger_trajectories} (equal, same times and starts); peak RSS "  # type: ignore[attr-defined]
+          f"{peak_rss_gb():.2f} GB")
+
+
 def threads_side_by_side(fn, threads, repeats):  # type: ignore[no-untyped-def]
     """Median wall and CPU seconds of ``fn`` at each thread count of ``threads``, the counts
     interleaved repeat by repeat (a shared machine's load then hits all alike); returns
@@ -175,9 +233,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--big", action="store_true", help="the issue-10 scale runs (minutes)")
+    ap.add_argument("--fused", action="store_true",
+                    help="density_kde with the KDE fused into the rollout, against unfused")
     args = ap.parse_args()
     if args.big:
         big()
+        return
+    if args.fused:
+        fused(args.repeats)
         return
     T = numba.get_num_threads()  # NUMBA_NUM_THREADS; the default runs use all of them
     threads = [1, T] if T > 1 else [1]
