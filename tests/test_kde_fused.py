@@ -137,3 +137,11 @@ def test_danger_distance_is_checked():
     with pytest.raises(TypeError, match="danger_distance"):
         density_kde(GRID, F, pol, sup, 1.0, x0=x0_of(10), n_steps=5, danger=slab,
                     danger_distance=lambda x, p: 1.0, compiled=(rhs, P))
+
+
+def test_fused_chunks_after_a_held_pilot_equal_the_unfused_kde():
+    # no bandwidth: the pilot (1024 trajectories) is held and scattered unfused, the rest
+    # runs fused onto the same field
+    old, new = _pair(GRID, x0=x0_of(1300, 4), t_s=0.02, n_steps=40, max_chunk_bytes=4e6)
+    assert new.info["streaming"].startswith("held pilot")
+    _same(old, new)
