@@ -284,10 +284,13 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
         state stops the trajectory and sets ``bad[i] = g``. Trajectory ``i`` reads and
         writes only its own slots, so ranges may run in any order, on any thread.
 
-        With ``KDE`` (``kx``: :meth:`FusedKde.kernel_args`), the states are written to
-        ``out`` only when ``rec``; at every substep ``dist(x, p) < 0`` (when ``dang``)
-        marks the trajectory as in danger (``entered``, ``first``: the time, as the numpy
-        test computes it); at every interval end ``j`` the sample ``x`` of mass
+        With ``KDE`` (``kx``: see :meth:`_Stepper.advance_kde`), ``out`` (n, N, k) and
+        ``uout`` (m, N, k) receive, when ``rec``, the state at the start of each of the
+        call's ``k`` intervals and the policy's input there (the first stage's, the
+        interpolation of :class:`~densafe.policy.GridPolicy` bit for bit); at every
+        substep ``dist(x, p) < 0`` (when ``dang``) marks the trajectory as in danger
+        (``entered``, ``first``: the time, as the numpy test computes it); at every
+        interval end ``j`` the sample ``x`` of mass
         ``tw[i] m[j]`` is deposited on ``tout`` (:func:`densafe.density.kde.deposit`, its
         outflow added to ``gacc[0]``), its masses below/above the box to ``omass``/``ofar``,
         and a step ``|x - x_prev|`` longer than ``hlim`` on an axis with an end near the box
@@ -316,7 +319,7 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
         if KDE:
             (dang, entered, first, t_s, klo, kdx, kshape, kstrides, kper, kh, masses, tw,
              tout, gacc, omass, ofar, khi, near_lo, near_hi, hlim, period, vj, vk, vm,
-             rec) = kx
+             rec, uout) = kx
             Lk = 1
             for a in range(n):
                 La = int(2.0 * kh[a] / kdx[a]) + 3
@@ -385,6 +388,14 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
                         cell_corners(xs2, 0, n, lo, dx, shape, strides, per, frac, stp, w, off)
                         for c in range(m):
                             u[c] = corner_sum(table, c, w, off, ncorner)
+                    if KDE:
+                        if rec and st == 0 and (s - 1) % substeps == 0:
+                            # a sample at an interval's start: its state and u*(x)
+                            r = (s - 1) // substeps
+                            for a in range(n):
+                                out[a, i, r] = xs[a]
+                            for c in range(m):
+                                uout[c, i, r] = u[c]
                     if st == 0:
                         rhs(xs, u, p, k1)
                     elif st == 1:
@@ -451,7 +462,7 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
                                 if x[a] > khi[a]:
                                     omass[a, 1] += wj
                                     ofar[a, 1] = max(ofar[a, 1], x[a])
-                if (not KDE or rec) and g % every == 0:
+                if not KDE and g % every == 0:
                     r = s // every - 1
                     for a in range(n):
                         out[a, i, r] = x[a]  # (n, N, K): a trajectory's run is contiguous
@@ -517,7 +528,8 @@ class FusedKde:
     is summed, and the recorded step is checked against the bandwidth (the test of
     :func:`~densafe.density.check_sampling_interval`); with ``dist`` the danger test
     ``dist(x, p) < 0`` runs at every substep. The samples are never stored (unless
-    ``record``: a caller that needs them, e.g. for a running cost, gets each block).
+    ``record``: a caller that needs them, e.g. for a running cost, gets each block's
+    samples at the intervals' starts with ``u*`` there).
 
     Trajectories are cut into :data:`KDE_GROUPS` groups, each with its own density table
     (the first is the caller's field) and accumulators; :meth:`reduce` adds them in group
@@ -669,6 +681,7 @@ class _Stepper:
         self.f = f
         self.buf = np.empty((1, n, N))
         self.cbuf = np.empty((n, N, 0))
+        self.ubuf = np.empty((0, N, 0))
         if engine == "compiled":
             assert isinstance(f, ClosedLoop) and f.compiled is not None
             assert isinstance(pol, GridPolicy)
@@ -833,10 +846,11 @@ class _Stepper:
         self.j += k
         return out
 
-    def advance_kde(self, k: int, fk: FusedKde, tw: Array) -> Array | None:
+    def advance_kde(self, k: int, fk: FusedKde, tw: Array) -> tuple[Array, Array] | None:
         """Advance the compiled engine ``k`` sampling intervals with the KDE's work fused
-        into the kernel (:class:`FusedKde`); return the states at the interval ends
-        ``(k, n, N)`` when ``fk.record`` (a reused buffer), else None.
+        into the kernel (:class:`FusedKde`); when ``fk.record``, return the states at the
+        intervals' starts (samples ``j .. j + k - 1``), ``(n, N, k)``, and the policy's
+        input there, ``(m, N, k)`` (reused buffers), else None.
 
         ``tw`` (N,) are the trajectories' relative weights. The stepper's ``danger``
         must equal ``fk.dist(x, p) < 0`` (or be None). Raises ValueError naming ``t_s``
@@ -846,12 +860,14 @@ class _Stepper:
         if self.engine != "compiled":
             raise InvalidInput("advance_kde needs the compiled engine")
         n, N = self.n, self.N
+        m = int(self.kc[0].shape[0])
         if fk.record:
-            if self.cbuf.shape[2] != k:
+            if self.cbuf.shape[2] != k or self.ubuf.shape != (m, N, k):
                 self.cbuf = np.empty((n, N, k))
-            out = self.cbuf
+                self.ubuf = np.empty((m, N, k))
+            out, uout = self.cbuf, self.ubuf
         else:
-            out = np.empty((n, N, 0))
+            out, uout = np.empty((n, N, 0)), np.empty((m, N, 0))
         vj = np.full(N, -1, dtype=np.int64)
         vk = np.zeros(N, dtype=np.int64)
         vm = np.zeros(N)
@@ -867,7 +883,8 @@ class _Stepper:
         def kx(g: int) -> tuple[Any, ...]:
             return (dang, entered, first, self.t_s, lo, dx, shape, strides, per, h,
                     fk.masses, twc, fk.tables[g], fk.gacc[g], fk.omass[g], fk.ofar[g], fk.hi,
-                    fk.near[0], fk.near[1], fk.hlim, fk.period, vj, vk, vm, bool(fk.record))
+                    fk.near[0], fk.near[1], fk.hlim, fk.period, vj, vk, vm, bool(fk.record),
+                    uout)
 
         self._sub = 0
         self._run_kernel(k * self.substeps, self.substeps, out, kde=(dist, kx))
@@ -875,16 +892,16 @@ class _Stepper:
         hit = np.flatnonzero(vj >= 0)
         if hit.size:
             i = int(hit[np.argmin(vj[hit])])
-            j, a, m = int(vj[i]), int(vk[i]), float(vm[i])
+            j, a, step = int(vj[i]), int(vk[i]), float(vm[i])
             raise InvalidInput(
                 f"`t_s` = {self.t_s:g} is too coarse for the KDE bandwidth: trajectory "
-                f"{i + self.offset} moves {m:.4g} on axis {a} in one recorded step "
+                f"{i + self.offset} moves {step:.4g} on axis {a} in one recorded step "
                 f"(t = {j * self.t_s:g} to {(j + 1) * self.t_s:g}), more "
                 f"than the kernel half-width h = {fk.h[a]:.4g} (max|F| t_s > h), so its "
-                f"samples skip nodes; use t_s <= {self.t_s * fk.h[a] / m:.3g} or a wider "
+                f"samples skip nodes; use t_s <= {self.t_s * fk.h[a] / step:.3g} or a wider "
                 "`bandwidth`"
             )
-        return out.transpose(2, 0, 1) if fk.record else None
+        return (out, uout) if fk.record else None
 
     def block(self, remaining: int) -> int:
         """Intervals per :meth:`advance` call: :data:`BLOCK_STEPS`, and

@@ -467,10 +467,12 @@ class _KdeJob:
                 self._out_mass[k, 1] += float(weights[above].sum())
                 self._out_far[k, 1] = max(self._out_far[k, 1], float(xk[above].max()))
 
-    def add_cost(self, samples: Array, weights: Array) -> None:
-        """Add ``sum m C(x, u(x))`` of the samples (with a ``running_cost``)."""
+    def add_cost(self, samples: Array, weights: Array, u: Array | None = None) -> None:
+        """Add ``sum m C(x, u(x))`` of the samples (with a ``running_cost``); ``u`` the
+        policy's inputs at them when known (``(m, S)``, as the policy returns them)."""
         if self.running_cost is not None:
-            u = np.asarray(self.policy(samples), dtype=float)
+            if u is None:
+                u = np.asarray(self.policy(samples), dtype=float)
             c = np.asarray(self.running_cost(samples, u), dtype=float).reshape(-1)
             if c.shape != weights.shape or not np.all(np.isfinite(c)):
                 raise InvalidInput("`running_cost` must return one finite value per sample")
@@ -547,10 +549,6 @@ class _KdeJob:
                                   record=self.running_cost is not None)
         fk = self.fused
         self.fused_chunks += 1
-        if self.running_cost is not None:
-            tk = time.perf_counter()
-            self.add_cost(sim.x, tw * self.masses(0, 1)[0])
-            self.t_kde += time.perf_counter() - tk
         while sim.j < self.M:
             check_interrupt()
             j0 = sim.j
@@ -558,12 +556,17 @@ class _KdeJob:
             ts = time.perf_counter()
             blk = sim.advance_kde(k, fk, tw)
             self.t_sim += time.perf_counter() - ts
-            if blk is not None:
+            if blk is not None:  # samples j0 .. j0 + k - 1 with u* there, for the cost
                 tk = time.perf_counter()
-                samples = np.ascontiguousarray(blk.transpose(1, 2, 0)).reshape(self.grid.ndim, -1)
-                weights = np.outer(tw, self.masses(j0 + 1, j0 + 1 + k)).ravel()
-                self.add_cost(samples, weights)
+                xb, ub = blk
+                weights = np.outer(tw, self.masses(j0, j0 + k)).ravel()
+                self.add_cost(xb.reshape(self.grid.ndim, -1), weights,
+                              ub.reshape(ub.shape[0], -1))
                 self.t_kde += time.perf_counter() - tk
+        if self.running_cost is not None:  # the last sample, j = M
+            tk = time.perf_counter()
+            self.add_cost(sim.x, tw * self.masses(self.M, self.M + 1)[0])
+            self.t_kde += time.perf_counter() - tk
 
     def stream(self, x0: Array, tw: Array, a: int, h: Array, rho: Array) -> tuple[float, Any]:
         sim = self.stepper(x0, a)
