@@ -486,10 +486,13 @@ class KdeMethod(DensityMethod):
         o.setdefault("danger", problem.danger)
         o.setdefault("running_cost", problem.cost)
         dist = getattr(o.get("compiled"), "distance", None)
-        if o["danger"] is problem.danger and dist is not None and hasattr(dist, "py_func"):
-            # the system's compiled distance: negative exactly in X_d (problem.danger, as
-            # the verification judges it), so the rollout kernel runs the danger test and
-            # the KDE's scatter itself (density_kde's `danger_distance`)
+        if (o["danger"] is problem.danger and problem.distance is not None
+                and dist is not None and hasattr(dist, "py_func")):
+            # the system's compiled distance: negative exactly where problem.danger is true
+            # (the problem's contract when it has a distance; a robot with a grid margin
+            # has none, since its danger set then reaches beyond distance < 0), so the
+            # rollout kernel runs the danger test and the KDE's scatter itself
+            # (density_kde's `danger_distance`)
             o.setdefault("danger_distance", dist)
 
     def penalty_reach(self, grid: Grid) -> Array | None:

@@ -145,3 +145,19 @@ def test_fused_chunks_after_a_held_pilot_equal_the_unfused_kde():
     old, new = _pair(GRID, x0=x0_of(1300, 4), t_s=0.02, n_steps=40, max_chunk_bytes=4e6)
     assert new.info["streaming"].startswith("held pilot")
     _same(old, new)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.04])
+def test_algorithm_1_fuses_the_danger_test_only_where_it_is_distance_below_zero(margin):
+    """With a grid margin the Segway's danger set reaches beyond ``distance < 0`` (the
+    problem then has no distance), so the compiled distance must not stand in for it."""
+    from densafe.engine import KdeMethod
+    from densafe.systems import segway
+
+    par = segway.Params(margin=margin)
+    prob = segway.problem(par)
+    grid = Grid([-2.1, -0.6, -0.4, -1.5], [2.1, 2.0, 0.4, 1.5], (13, 6, 8, 6))
+    m = KdeMethod({"bandwidth_cells": 1.5, "t_s": 0.01, "compiled": segway.compiled(par)})
+    m.prepare(prob, grid, seed=0)
+    assert ("danger_distance" in m.options) == (margin == 0.0)
+    assert (prob.distance is None) == (margin > 0.0)
