@@ -14,9 +14,11 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from densafe._jitcache import cached
 from densafe.density import stationary_density
 from densafe.density.kde import kde_on_grid
 from densafe.density.result import DensityResult
@@ -24,7 +26,7 @@ from densafe.density.rollout import closed_loop, horizon_steps, rollout
 from densafe.errors import InvalidInput
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings, solve_hjb
-from densafe.integrators import rk4_step
+from densafe.integrators import rk4_stage, rk4_step, rk4_update
 from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
 from densafe.supply import as_generator
@@ -263,9 +265,112 @@ def check_sampling_before_start(problem: SafeControlProblem, grid: Grid, t_s: fl
 # ------------------------------------------------------------------ where u0 is optimal
 _REGION_CHUNK = 1 << 16  # nodes simulated at once by nominal_region
 
+@numba.njit(error_model="numpy", nogil=True)
+def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
+                   periodic, blo, bhi, near, u_lo, u_hi, R, cost_tol, dt, steps, out):
+    """:func:`nominal_region`'s test for the nodes ``start .. stop - 1``, one node at a
+    time, with the system's compiled ``rhs``, ``nominal`` and ``distance``: RK4 of u0's
+    clipped closed loop, every state (the node's included) checked for a zero running cost
+    ``(clip(u0) - u0)^T R (clip(u0) - u0) <= cost_tol``, finite, in the box on bounded
+    axes (periodic ones wrap), nearest node not in ``near``, ``distance >= 0``."""
+    n = lo.shape[0]
+    m = u_lo.shape[0]
+    x = np.empty(n)
+    xs = np.empty(n)
+    k1 = np.empty(n)
+    k2 = np.empty(n)
+    k3 = np.empty(n)
+    k4 = np.empty(n)
+    u = np.empty(m)
+    hh = 0.5 * dt
+    h6 = dt / 6.0
+    for node in range(start, stop):
+        rem = node
+        for a in range(n - 1, -1, -1):  # C order: the last axis varies fastest
+            x[a] = lo[a] + (rem % shape[a]) * dx[a]
+            rem //= shape[a]
+        ok = True
+        for step in range(steps + 1):
+            # the state's test (the numpy path's `clean`)
+            near_at = 0
+            for a in range(n):
+                if not math.isfinite(x[a]):
+                    ok = False
+                    break
+                if not periodic[a] and (x[a] < blo[a] or x[a] > bhi[a]):
+                    ok = False
+                    break
+                i = int(np.rint((x[a] - lo[a]) / dx[a]))
+                if periodic[a]:
+                    i = i % shape[a]
+                elif i < 0:
+                    i = 0
+                elif i > shape[a] - 1:
+                    i = shape[a] - 1
+                near_at += i * strides[a]
+            if not ok or near[near_at] or distance(x, p) < 0.0:
+                ok = False
+                break
+            nominal(x, p, u)
+            q = 0.0
+            for a in range(m):
+                da = min(max(u[a], u_lo[a]), u_hi[a]) - u[a]
+                for b in range(m):
+                    db = min(max(u[b], u_lo[b]), u_hi[b]) - u[b]
+                    q += da * R[a, b] * db
+            if not q <= cost_tol:
+                ok = False
+                break
+            if step == steps:
+                break
+            for st in range(4):  # RK4 of x' = F(x, clip(u0(x)))
+                for a in range(n):
+                    xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, dt)
+                if st > 0:
+                    nominal(xs, p, u)
+                for j in range(m):
+                    u[j] = min(max(u[j], u_lo[j]), u_hi[j])
+                if st == 0:
+                    rhs(xs, u, p, k1)
+                elif st == 1:
+                    rhs(xs, u, p, k2)
+                elif st == 2:
+                    rhs(xs, u, p, k3)
+                else:
+                    rhs(xs, u, p, k4)
+            for a in range(n):
+                v = rk4_update(x[a], k1[a], k2[a], k3[a], k4[a], h6)
+                if periodic[a] and math.isfinite(v):
+                    L = bhi[a] - blo[a]
+                    y = (v - blo[a]) - L * math.floor((v - blo[a]) / L)
+                    if y >= L:
+                        y = 0.0
+                    v = blo[a] + y
+                x[a] = v
+        out[node] = ok
+
+
+_REGION_KERNEL = cached(_region_kernel)  # on disk, keyed by what rhs, nominal, distance are
+
+
+def _compiled_region_ok(problem: SafeControlProblem, compiled: Any, grid: Grid) -> bool:
+    """Whether the compiled region test computes the numpy one: the system's compiled
+    parts, a cost ``|u - u0|^2_R`` (no state cost) whose ``u0`` is the compiled nominal,
+    and a problem whose danger set is ``distance < 0`` (it has a distance; a robot with a
+    grid margin has none)."""
+    from densafe.problem import QuadraticCost
+    from densafe.verify import CompiledSystem, _reference_is_compiled
+
+    cost = problem.cost
+    return (isinstance(compiled, CompiledSystem) and isinstance(cost, QuadraticCost)
+            and cost.state_cost is None and cost.reference is not None
+            and problem.distance is not None
+            and _reference_is_compiled(cost, compiled, grid.ndim, grid))
+
+
 def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bool_],
-                   margin: Any, *, tail: float = 1e-3,
-                   cost_tol: float = 1e-12) -> NDArray[np.bool_] | None:
+                   margin: Any, *, tail: float = 1e-3, cost_tol: float = 1e-12,
+                   compiled: Any = None) -> NDArray[np.bool_] | None:
     """The nodes from which the nominal controller is exactly optimal, at zero cost.
 
     The cost (26) is ``|u - u0|^2 >= 0`` and the penalty ``>= 0``, so wherever the closed
@@ -287,6 +392,13 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
 
     Beyond ``T`` the value there is at most ``tail`` times the largest value, which is
     what the Dirichlet value 0 neglects.
+
+    With ``compiled`` (the system's :class:`~densafe.verify.CompiledSystem`), a cost
+    without state cost whose reference is its compiled nominal, and a problem with a
+    distance (so that ``danger`` is ``distance < 0``), the same test runs in one compiled
+    kernel per node (the nodes shared out among threads); otherwise in numpy, in chunks of
+    nodes. The two evaluate the system's model with different arithmetic, so a node whose
+    loop grazes a limit of the test to rounding can fall either way.
 
     Returns None when the problem has no nominal controller to follow (its cost is not a
     :class:`~densafe.problem.QuadraticCost` with a ``reference``) or its callables are
@@ -329,6 +441,8 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     T = math.log(1.0 / tail) / problem.kappa
     dt = min(0.5 / rate if rate > 0 else T, T / 50)
     steps = int(math.ceil(T / dt))
+    if compiled is not None and _compiled_region_ok(problem, compiled, grid):
+        return _region_compiled(problem, grid, compiled, near, cost_tol, dt, steps)
     glo, ghi = grid.lo[:, None], grid.hi[:, None]
     bounded = ~np.asarray(grid.periodic, bool)
 
@@ -356,6 +470,38 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
                 x = grid.wrap(x)
         region[alive] = True
     return region.reshape(grid.shape)
+
+
+#: Nodes per task of the compiled region test (the tasks are shared out among threads).
+_REGION_TASK = 1 << 12
+
+
+def _region_compiled(problem: SafeControlProblem, grid: Grid, compiled: Any,
+                     near: NDArray[np.bool_], cost_tol: float, dt: float,
+                     steps: int) -> NDArray[np.bool_]:
+    from densafe.problem import QuadraticCost
+    from densafe.tasks import run_tasks, thread_count
+
+    cost = problem.cost
+    assert isinstance(cost, QuadraticCost)
+    lo, dx, shape, strides, periodic = grid.kernel_constants()
+    out = np.zeros(grid.size, dtype=np.bool_)
+    near_flat = np.ascontiguousarray(near.ravel())
+    blo, bhi = np.asarray(grid.lo, dtype=float), np.asarray(grid.hi, dtype=float)
+    p = np.ascontiguousarray(compiled.p, dtype=float)
+    args = (np.ascontiguousarray(problem.u_lo, dtype=float),
+            np.ascontiguousarray(problem.u_hi, dtype=float),
+            np.ascontiguousarray(cost.R, dtype=float))
+    ntask = -(-grid.size // _REGION_TASK)
+
+    def task(t: int) -> None:
+        _REGION_KERNEL(compiled.rhs, compiled.nominal, compiled.distance, p,
+                       t * _REGION_TASK, min((t + 1) * _REGION_TASK, grid.size), lo, dx,
+                       shape, strides, periodic, blo, bhi, near_flat, *args, float(cost_tol),
+                       float(dt), int(steps), out)
+
+    run_tasks(task, ntask, thread_count(None))
+    return out.reshape(grid.shape)
 
 
 # ------------------------------------------------------------------ trajectory check

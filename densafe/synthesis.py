@@ -1108,7 +1108,8 @@ def _nominal_region(run: _Run) -> None:
     reach = run.method.penalty_reach(run.grid)
     if reach is None:
         return
-    region = nominal_region(run.problem, run.grid, eng.danger, reach)
+    region = nominal_region(run.problem, run.grid, eng.danger, reach,
+                            compiled=run.method.options.get("compiled"))
     run.known_nodes = 0 if region is None else int(region.sum())
     if region is not None and region.any():
         eng.set_known(region)

@@ -187,3 +187,29 @@ def test_the_region_does_not_depend_on_the_chunking(monkeypatch):
     monkeypatch.setattr(engine, "_REGION_CHUNK", 97)
     np.testing.assert_array_equal(nominal_region(prob, grid, danger, [0.3, 0.3]), whole)
     assert 0 < whole.sum() < grid.size
+
+
+@pytest.mark.parametrize("name", ["segway", "acc"])
+def test_the_compiled_region_is_the_numpy_region_node_for_node(name):
+    """With the system's compiled parts the region's test runs in one kernel per node; it
+    must keep exactly the nodes the numpy path keeps (shipped scenarios, a coarser grid for
+    the Segway), and a problem whose danger set is wider than ``distance < 0`` (a grid
+    margin) must not take it."""
+    from densafe.engine import _compiled_region_ok
+    from densafe.scenario import load_scenario
+
+    rr = load_scenario(name, ["grid.shape=[25, 8, 10, 8]"] if name == "segway" else []
+                       ).resolve()
+    prob, grid = rr.problem, rr.grid
+    danger = prob.danger_mask(grid)
+    margin = (1.0 if name == "segway" else 3.0) * np.asarray(grid.spacing)
+    assert _compiled_region_ok(prob, rr.compiled, grid)
+    fast = nominal_region(prob, grid, danger, margin, compiled=rr.compiled)
+    slow = nominal_region(prob, grid, danger, margin)
+    assert slow is not None and fast is not None
+    np.testing.assert_array_equal(fast, slow)
+    if name == "segway":
+        assert 0 < slow.sum() < slow.size
+        wide = load_scenario("segway", ["grid.shape=[25, 8, 10, 8]",
+                                        "system.params.margin=0.04"]).resolve()
+        assert not _compiled_region_ok(wide.problem, wide.compiled, wide.grid)
