@@ -67,6 +67,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numba
 import numpy as np
@@ -84,6 +85,7 @@ from densafe.density.semilagrangian import (
 )
 from densafe.errors import InvalidInput, SolverFailure
 from densafe.grid import Grid
+from densafe.hjb.sl_kernel import CompiledChain, compiled_chain
 from densafe.hjb.solver import penalty_field
 from densafe.problem import Cost, Dynamics, QuadraticCost, as_input_box
 
@@ -95,6 +97,8 @@ Array = NDArray[np.float64]
 #: moving no node over one cell with the fastest input), ``substeps = cfl``.
 DEFAULT_SL_CFL = 4.0
 MODES = ("auto", "deviation", "constant")
+#: The ``engine`` values of :func:`solve_hjb_sl`.
+ENGINES = ("auto", "compiled", "numpy")
 
 
 @dataclass
@@ -137,6 +141,11 @@ class SLSolution:
         The path points ``x_i(t_m)``, ``m = 1..substeps``, of the returned policy.
     weights : ndarray, shape (substeps + 1,)
         The path weights ``w_m`` (they sum to ``(1 - gamma) / kappa``).
+    engine : str
+        ``"compiled"`` (the paths and the improvement ran in
+        :mod:`densafe.hjb.sl_kernel`) or ``"numpy"``.
+    engine_note : str
+        Why the numpy path ran where ``engine = "auto"`` was asked ('' otherwise).
     """
 
     grid: Grid
@@ -161,6 +170,8 @@ class SLSolution:
     P: sp.csr_matrix = field(repr=False)
     path: list[Array] = field(repr=False)
     weights: Array = field(repr=False)
+    engine: str = "numpy"
+    engine_note: str = ""
 
     def density(self, phi: ArrayLike, *, solver: str = "auto",
                 rtol: float = 1e-12) -> tuple[Array, Array]:
@@ -397,6 +408,8 @@ def solve_hjb_sl(
     initial_action: ArrayLike | None = None,
     callback: Callable[[int, Array, Array], None] | None = None,
     evaluate_only: bool = False,
+    compiled: Any = None,
+    engine: str = "auto",
 ) -> SLSolution:
     """Policy iteration on the semi-Lagrangian chain of the discounted problem (module doc).
 
@@ -444,6 +457,18 @@ def solve_hjb_sl(
         Evaluate ``initial_action`` and return it, without improving it (``converged``
         then says whether the evaluation met ``rtol``); the chain and its dual are those
         of that policy.
+    compiled : CompiledSystem, optional
+        The system's compiled parts (``rhs``, ``nominal``, ``p``;
+        :class:`~densafe.verify.CompiledSystem`). With them, a
+        :class:`~densafe.problem.QuadraticCost` without a state cost whose reference is
+        None or the compiled nominal, and ``rhs`` equal to ``dynamics`` (both checked on
+        256 nodes, :func:`densafe.hjb.sl_kernel.why_not`), the paths and the whole
+        improvement run in compiled kernels (:mod:`densafe.hjb.sl_kernel`; the same ``V``
+        and policy to rounding, measured 1e-10 or closer in tests/test_sl_primal.py).
+    engine : {"auto", "compiled", "numpy"}
+        ``"auto"``: compiled where it can (else numpy, the reason in
+        ``SLSolution.engine_note``); ``"compiled"``: raise where it cannot; ``"numpy"``:
+        the vectorized numpy path.
 
     Returns
     -------
@@ -477,6 +502,10 @@ def solve_hjb_sl(
         raise InvalidInput(f"`rtol` must lie in (0, 1), got {rtol!r}")
     if not (math.isfinite(cfl) and cfl > 0):
         raise InvalidInput(f"`cfl` must be positive and finite, got {cfl!r}")
+    if engine not in ENGINES:
+        raise InvalidInput(f"`engine` must be one of {ENGINES}, got {engine!r}")
+    if engine == "compiled" and compiled is None:
+        raise InvalidInput("`engine` = 'compiled' needs `compiled` (the system's compiled parts)")
     pen = penalty_field(grid, sigma, danger)
     step = _speed_step(grid, dynamics, lo, hi, ref)
     if not math.isfinite(step):
@@ -493,6 +522,16 @@ def solve_hjb_sl(
                    int(substeps))
     m, N = lo.size, grid.size
     X = chain.X
+    fast: CompiledChain | None = None
+    note = ""
+    if engine != "numpy" and compiled is not None:
+        fast, note = compiled_chain(grid, dynamics, cost, lo, hi, ref is not None, pen,
+                                    chain.w, float(dt), chain.gamma, int(substeps), compiled)
+        if fast is None and engine == "compiled":
+            raise InvalidInput(f"`engine` = 'compiled' cannot run here: {note}")
+    elif engine == "auto":
+        note = "no compiled parts"
+    runner: _Chain | CompiledChain = chain if fast is None else fast
     # the action's range per node
     if ref is not None:
         c0 = np.clip(np.asarray(ref(X), dtype=float).reshape(m, N), lo[:, None], hi[:, None])
@@ -519,7 +558,7 @@ def solve_hjb_sl(
     it = 0
     for it in range(1, int(max_iter) + 1):
         t0 = time.perf_counter()
-        run, penv, y, _ = chain.run(a)
+        run, penv, y, _ = runner.run(a)
         P = interpolation_matrix(grid, y)
         Vn, res = _solve(P, chain.gamma, run + penv, V, np.inf, solver, rtol)
         tim["evaluation"] += time.perf_counter() - t0
@@ -537,7 +576,10 @@ def solve_hjb_sl(
             break
         t0 = time.perf_counter()
         q_cur = run + penv + chain.gamma * interpolate_values(grid, V, y)
-        a_new = _improve(chain, V, a, q_cur, alo, ahi, span, n_candidates, refine_tol)
+        if fast is None:
+            a_new = _improve(chain, V, a, q_cur, alo, ahi, span, n_candidates, refine_tol)
+        else:
+            a_new = fast.improve(V, a, q_cur, alo, ahi, span, n_candidates, refine_tol)
         tim["improvement"] += time.perf_counter() - t0
         change = float(np.max(np.abs(a_new - a) / span)) if N else 0.0
         pchange.append(change)
@@ -550,7 +592,7 @@ def solve_hjb_sl(
         if it < max_iter:  # at max_iter keep the evaluated policy: V is its value
             a = a_new
     assert V is not None
-    run, penv, y, path = chain.run(a, keep=True)
+    run, penv, y, path = runner.run(a, keep=True)
     P = interpolation_matrix(grid, y)
     tim["total"] = time.perf_counter() - t_start
     policy = chain.inputs(X, a).reshape((m,) + grid.shape)
@@ -561,7 +603,8 @@ def solve_hjb_sl(
                       value_change=vchange, policy_change=pchange, increase=increase,
                       linear_residual=res, dt=float(dt), gamma=chain.gamma,
                       substeps=int(substeps), timings=tim, running=run, penalty=penv, P=P,
-                      path=path, weights=chain.w)
+                      path=path, weights=chain.w,
+                      engine="numpy" if fast is None else "compiled", engine_note=note)
 
 
 def _improve(chain: _Chain, V: Array, a: Array, q_cur: Array, alo: Array, ahi: Array,
