@@ -12,6 +12,10 @@ nodes, the share of the *far* nodes (``benchmarks/penalty_spread.py``: u0's loop
 the box and two bandwidths from the danger nodes for the verification horizon; there the
 exact u* is u0) where ``|u* - clip(u0)|`` is below 1% of the input range, the median and
 worst deviation there, the policy iterations and the wall time.
+
+The semi-Lagrangian primal runs with each engine of ``--engines`` (default ``compiled``;
+``numpy,compiled`` gives the before/after in one process, with the largest differences of
+``V`` and of the policy between the two); ``--only-sl`` skips the upwind rows.
 """
 
 from __future__ import annotations
@@ -41,6 +45,9 @@ def main() -> None:
     ap.add_argument("--run", default=None, help="a run dir whose sigma_max to use")
     ap.add_argument("--cfl", type=float, default=DEFAULT_SL_CFL)
     ap.add_argument("--set", action="append", default=[], dest="overrides")
+    ap.add_argument("--engines", default="compiled",
+                    help="comma-separated engines of the SL primal (numpy, compiled)")
+    ap.add_argument("--only-sl", action="store_true")
     args = ap.parse_args()
     sigma = args.sigma
     if sigma is None and args.run:
@@ -48,7 +55,9 @@ def main() -> None:
         it = res["returned_iteration"]
         sigma = next(h["sigma_max"] for h in res["history"] if h["iteration"] == it)
     sc = load_scenario(args.scenario, args.overrides)
-    prob, grid = sc.problem(), sc.grid()
+    rr = sc.resolve()
+    prob, grid = rr.problem, rr.grid
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     far, danger, h = far_nodes(sc, prob, grid)
     lo, hi = np.asarray(prob.u_lo, float), np.asarray(prob.u_hi, float)
     pts = grid.points().reshape(grid.ndim, -1)
@@ -64,12 +73,21 @@ def main() -> None:
           "iterations | converged | time (s) |")
     print("|---:|---|---:|---:|---:|---:|---:|---:|---|---:|")
     for sig in [0.0] + ([sigma] if sigma else []):
-        for name in ("upwind", "upwind + nominal region", "semi-Lagrangian"):
+        names = ([] if args.only_sl else ["upwind", "upwind + nominal region"]) + \
+            [f"semi-Lagrangian {e}" for e in engines]
+        first = None
+        for name in names:
             pen = dict(sigma=sig, danger=danger) if sig else {}
             t0 = time.perf_counter()
-            if name == "semi-Lagrangian":
-                s = solve_hjb_sl(grid, **kw, **pen, cfl=args.cfl)  # type: ignore[arg-type]
+            if name.startswith("semi-Lagrangian"):
+                s = solve_hjb_sl(grid, **kw, **pen, cfl=args.cfl,  # type: ignore[arg-type]
+                                 compiled=rr.compiled, engine=name.split()[-1])
                 its, conv, extra = s.iterations, s.converged, f" (dt {s.dt:.3g})"
+                if first is None:
+                    first = s
+                else:
+                    extra += (f" (vs first: max dV {np.max(np.abs(s.value - first.value)):.2g}"
+                              f", max du {np.max(np.abs(s.policy - first.policy)):.2g})")
             else:
                 known = dict(known=region, known_policy=ref.reshape((len(lo),) + grid.shape)) \
                     if name != "upwind" and region is not None else {}

@@ -121,8 +121,15 @@ def _synthesize(rr: ResolvedRun, out_dir: Path, resume: bool, progress: bool,
     opts = dict(sc.density_options())
     if sc.synthesis.density == "kde" and rr.compiled is not None:
         opts.setdefault("compiled", rr.compiled)  # the fused rollout engine (same states)
+    engine = None
+    if sc.synthesis.primal == "semi-lagrangian":
+        from densafe.sl_engine import SemiLagrangianEngine
+
+        # the compiled path kernel where the system has compiled parts
+        engine = SemiLagrangianEngine(rr.problem, rr.grid, cfl=float(sc.synthesis.primal_cfl),
+                                      compiled=rr.compiled)
     return synthesize(rr.problem, rr.grid, sc.synthesis, density_options=opts,
-                      checkpoint_dir=out_dir, resume=resume, progress=progress)
+                      checkpoint_dir=out_dir, resume=resume, progress=progress, engine=engine)
 
 
 # ---------------------------------------------------------------------- verification
@@ -278,6 +285,9 @@ def run(scenario: str | Path | Scenario, out: str | Path, *, overrides: Sequence
     if backend == "petsc" and resume:
         raise InvalidInput("`--resume` is not supported with `--backend petsc` (no checkpoints)")
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, overrides)
+    if backend == "petsc" and sc.synthesis.primal != "upwind":
+        raise InvalidInput(f"`synthesis.primal` = {sc.synthesis.primal!r} is not distributed by "
+                           "`--backend petsc` (the upwind primal only): use the serial backend")
     out_dir = Path(out)
     rank = _mpi_rank(backend)
     if rank != 0:  # a worker rank: the synthesis only; rank 0 verifies and writes

@@ -53,14 +53,20 @@ class SemiLagrangianEngine(SerialEngine):
         ``dt``, ``substeps``, ``n_candidates``, ``refine_tol``, ``policy_tol``,
         ``max_iter``, ``solver``, ``rtol``, ``mode``); an unknown key raises
         :class:`~densafe.errors.InvalidInput` naming it.
+    compiled : CompiledSystem, optional
+        The system's compiled parts: with them the chain's paths and improvement run in
+        the compiled kernels where they fit (``solve_hjb_sl``'s ``compiled``; the same
+        ``V`` and policy to rounding).
     """
 
     name = "semi-lagrangian"
     OPTIONS = ("cfl", "dt", "substeps", "n_candidates", "refine_tol", "policy_tol",
                "max_iter", "solver", "rtol", "mode")
 
-    def __init__(self, problem: SafeControlProblem, grid: Grid, **options: Any) -> None:
+    def __init__(self, problem: SafeControlProblem, grid: Grid, *, compiled: Any = None,
+                 **options: Any) -> None:
         super().__init__(problem, grid, None)
+        self.compiled = compiled
         bad = sorted(set(options) - set(self.OPTIONS))
         if bad:
             raise InvalidInput(f"unknown option(s) of the semi-Lagrangian primal: {bad}; "
@@ -100,7 +106,8 @@ class SemiLagrangianEngine(SerialEngine):
         p = self.problem
         sol = solve_hjb_sl(self.grid, dynamics=p.dynamics, cost=p.cost, kappa=p.kappa,
                            u_lo=p.u_lo, u_hi=p.u_hi, sigma=penalty, danger=penalty_set,
-                           initial_action=self._initial_action(policy), **self.options)
+                           initial_action=self._initial_action(policy),
+                           compiled=self.compiled, **self.options)
         self.last = sol
         self.actions[self._key(sol.policy)] = sol.action
         rtol = float(self.options.get("rtol", 1e-10))
@@ -124,7 +131,7 @@ class SemiLagrangianEngine(SerialEngine):
             p = self.problem
             sol = solve_hjb_sl(self.grid, dynamics=p.dynamics, cost=p.cost, kappa=p.kappa,
                                u_lo=p.u_lo, u_hi=p.u_hi, initial_action=action,
-                               evaluate_only=True, **self.options)
+                               evaluate_only=True, compiled=self.compiled, **self.options)
         t1 = time.perf_counter()
         rtol = float(options.get("rtol", 1e-11))
         rho, _ = sol.density(self.phi, solver=str(options.get("solver", "auto")), rtol=rtol)
@@ -138,4 +145,5 @@ class SemiLagrangianEngine(SerialEngine):
 
     def describe(self) -> dict[str, Any]:
         return {"primal": "semi-lagrangian",
-                "primal_options": {k: v for k, v in self.options.items()}}
+                "primal_options": {k: v for k, v in self.options.items()},
+                "primal_engine": "numpy" if self.last is None else self.last.engine}

@@ -77,6 +77,7 @@ from densafe.engine import (
 from densafe.errors import InvalidArgumentType, InvalidInput, ResultError
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings
+from densafe.hjb.semilagrangian import DEFAULT_SL_CFL
 from densafe.io import atomic_savez, load_npz, read_result_file
 from densafe.policy import DEFAULT_JUMP, GridPolicy, read_runtime_policy
 from densafe.problem import SafeControlProblem
@@ -96,6 +97,8 @@ __all__ = [
 
 Array = NDArray[np.float64]
 STEPS = ("auto", "fixed")
+#: ``synthesis.primal``: the penalized HJB solve (SynthesisSettings).
+PRIMALS = ("upwind", "semi-lagrangian")
 CHECKPOINT = "checkpoint"
 CHECKPOINT_FORMAT = "densafe.checkpoint/2"
 #: Infeasible: after ``patience`` doublings of the step the danger fraction fell by less
@@ -161,6 +164,16 @@ class SynthesisSettings:
         (KDE; 3 cells otherwise) from the danger nodes. Without it the upwind scheme's
         diffusion bends ``u*`` away from ``u0`` there. Serial engine only (the PETSc
         backend runs without it).
+    primal : {"upwind", "semi-lagrangian"}
+        The penalized HJB solve: the upwind scheme (:func:`densafe.solve_hjb`, the
+        default) or the semi-Lagrangian chain (:func:`densafe.hjb.semilagrangian.
+        solve_hjb_sl` in :class:`densafe.sl_engine.SemiLagrangianEngine`: less diffusive,
+        ``V = 0`` where u0's own loop runs clean, no nominal region needed). Chosen when
+        :func:`synthesize` builds its engine (no ``engine`` given); the PETSc backend
+        refuses ``"semi-lagrangian"``.
+    primal_cfl : float
+        ``"semi-lagrangian"``: the chain's step ``dt`` in CFL steps of the fastest input
+        (``solve_hjb_sl``'s ``cfl``, > 0). Ignored by the upwind primal.
     """
 
     density: str = "kde"
@@ -179,11 +192,19 @@ class SynthesisSettings:
     patience: int = 8
     optimality_solves: int = 8
     nominal_region: bool = True
+    primal: str = "upwind"
+    primal_cfl: float = DEFAULT_SL_CFL
 
     def __post_init__(self) -> None:
         if self.density not in DENSITY_METHODS:
             raise InvalidInput(f"`density` must be one of {tuple(DENSITY_METHODS)}, "
                              f"got {self.density!r}")
+        if self.primal not in PRIMALS:
+            raise InvalidInput(f"`primal` must be one of {PRIMALS}, got {self.primal!r}")
+        if (isinstance(self.primal_cfl, bool) or not isinstance(self.primal_cfl, int | float)
+                or not math.isfinite(self.primal_cfl) or self.primal_cfl <= 0):
+            raise InvalidInput(f"`primal_cfl` must be a positive finite number, got "
+                               f"{self.primal_cfl!r}")
         if self.step not in STEPS:
             raise InvalidInput(f"`step` must be one of {STEPS}, got {self.step!r}")
         positive("tol", self.tol)
@@ -922,7 +943,16 @@ def synthesize(
     if engine is None:
         check_memory(hjb_bytes(grid.size, grid.ndim, m) + (12 + 2 * m) * 8 * grid.size,
                      f"Algorithm 1 on a grid of {grid.size:,} nodes {grid.shape}")
-        engine = SerialEngine(problem, grid, hjb_settings)
+        if st.primal == "semi-lagrangian":
+            from densafe.sl_engine import SemiLagrangianEngine
+
+            if hjb_settings is not None:
+                raise InvalidInput("`hjb_settings` are the upwind primal's; "
+                                   "`primal` = 'semi-lagrangian' takes none")
+            engine = SemiLagrangianEngine(problem, grid, cfl=float(st.primal_cfl),
+                                          compiled=opts.get("compiled"))
+        else:
+            engine = SerialEngine(problem, grid, hjb_settings)
     method = density_method(st.density, opts)
     _check_problem(engine)
     method.prepare(problem, grid, st.seed)  # KDE: t_s = "auto", bandwidth_cells, t_s check
@@ -999,7 +1029,9 @@ def _check_problem(engine: Engine) -> None:
 
 def _described(st: SynthesisSettings, method: DensityMethod) -> dict[str, Any]:
     """The run's description, split as the checkpoint's fingerprint is."""
-    free = ("max_iter", "checkpoint_every", "seed", "optimality_solves")
+    free: tuple[str, ...] = ("max_iter", "checkpoint_every", "seed", "optimality_solves")
+    if st.primal == "upwind":  # a checkpoint written before the keys existed still matches
+        free += ("primal", "primal_cfl")
     dens = {k: v for k, v in method.fingerprint_options().items()
             if k not in method.estimator_keys}
     est = {"seed": st.seed} | {k: method.options.get(k) for k in method.estimator_keys}

@@ -53,6 +53,9 @@ def _write(tmp_path, text, name="s.toml"):
         ('base = "dubins"\n[system.params]\nwheels = 3\n', "system.params.wheels"),
         ('base = "dubins"\n[density]\nbandwith = [0.2, 0.2, 0.3]\n', "density.bandwith"),
         ('base = "dubins"\n[synthesis]\nstepsize = 3\n', "synthesis.stepsize"),
+        ('base = "dubins"\n[synthesis]\nprimal = "lagrangian"\n', "synthesis.primal"),
+        ('base = "dubins"\n[synthesis]\nprimal_cfl = 0\n', "synthesis.primal_cfl"),
+        ('base = "dubins"\n[synthesis]\nprimal_cfl = "4"\n', "synthesis.primal_cfl"),
         ('base = "dubins"\n[verify]\nsamples = 0\n', "verify.samples"),
         ('base = "dubins"\n[system]\nkappa = -1\n', "system.kappa"),
         ('base = "dubins"\n[grid]\nshape = [10, 10]\n', "grid.shape"),
@@ -179,3 +182,25 @@ def test_scenario_json_with_its_run_id_loads(tmp_path):
     q.write_text('run_id = "x"\nbase = "acc"\n')  # only scenario.json may carry one
     with pytest.raises(ValueError, match="run_id"):
         load_scenario(q)
+
+
+def test_primal_key_default_and_override(tmp_path):
+    """`[synthesis] primal` is "upwind" by default and left out of the checkpoint's
+    fingerprint then (a checkpoint from before the key still matches); `--set
+    synthesis.primal=semi-lagrangian` selects the chain; `--backend petsc` refuses it
+    before anything is written."""
+    from densafe import app
+    from densafe.synthesis import _described, density_method
+
+    sc = load_scenario("dubins")
+    assert sc.synthesis.primal == "upwind" and sc.synthesis.primal_cfl == 4.0
+    assert sc.to_dict()["synthesis"]["primal"] == "upwind"
+    method = density_method("kde", {})
+    assert "primal" not in _described(sc.synthesis, method)["settings"]
+    sl = load_scenario("dubins", ["synthesis.primal=semi-lagrangian", "synthesis.primal_cfl=8"])
+    assert sl.synthesis.primal == "semi-lagrangian" and sl.synthesis.primal_cfl == 8.0
+    assert _described(sl.synthesis, method)["settings"]["primal"] == "semi-lagrangian"
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match="synthesis.primal"):
+        app.run(sl, out, progress=False, backend="petsc")
+    assert not out.exists()

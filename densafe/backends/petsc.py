@@ -1291,6 +1291,9 @@ def synthesize_petsc(
             f"`problem` must be a SafeControlProblem, got {type(problem).__name__}")
     if not isinstance(grid, Grid):
         raise InvalidArgumentType(f"`grid` must be a densafe.Grid, got {type(grid).__name__}")
+    if st.primal != "upwind":
+        raise InvalidInput(f"`primal` = {st.primal!r} is not distributed by the PETSc backend: "
+                           "it runs the upwind primal only (use the serial backend)")
     if st.density == "characteristics":
         raise InvalidInput("`density='characteristics'` is not distributed by the PETSc "
                          "backend: use 'adjoint' or 'kde'")

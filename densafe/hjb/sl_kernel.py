@@ -58,10 +58,18 @@ GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 # ------------------------------------------------------------------------- the kernels
 @numba.njit(cache=True, inline="always")
-def _interp_at(x2, table, lo, dx, shape, strides, per, i0, i1, th):  # type: ignore[no-untyped-def]
-    """``(I table)(x2[:, 0])``: the arithmetic of ``interpolate_values``' kernel."""
+def _interp_at(x2, table, lo, dx, shape, strides, per, i0, i1, th, live):  # type: ignore[no-untyped-def]
+    """``(I table)(x2[:, 0])``: the arithmetic of ``interpolate_values``' kernel. ``live``
+    (size 0: all) marks the cells, by their lower node, with a nonzero corner; another
+    cell gives 0.0 at once, as the sum of its zero terms would."""
     n = x2.shape[0]
     cell_of(x2, 0, lo, dx, shape, per, i0, i1, th)
+    if live.shape[0] != 0:
+        low = 0
+        for k in range(n):
+            low += i0[k] * strides[k]
+        if not live[low]:
+            return 0.0
     s = 0.0
     for c in range(1 << n):
         col, wt = corner_of(c, n, i0, i1, th, strides)
@@ -85,8 +93,8 @@ def _inputs(act, r, ulo, uhi, deviation, u):  # type: ignore[no-untyped-def]
             u[q] = act[q]
 
 
-@numba.njit(nogil=True, error_model="numpy")
-def _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, path, keep):  # type: ignore[no-untyped-def]
+@numba.njit(nogil=True, error_model="numpy", inline="always")
+def _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, live, path, keep):  # type: ignore[no-untyped-def]
     """The path of node ``i`` under the action ``act`` (m,): returns ``(b_run, b_pen,
     bad)`` with the landing point in ``sk[0]`` (``bad`` the first substep whose state is
     not finite, 0 if none). ``c`` = (R, ulo, uhi, w, h, M, deviation, cost_ref), ``gk`` the
@@ -165,7 +173,8 @@ def _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, path, keep): 
             cst += (u[q] - r[q]) * s
         run = run + w[mm] * cst
         if any_pen:
-            pv = pv + w[mm] * _interp_at(x2, pen, lo, dx, shape, strides, per, i0, i1, th)
+            pv = pv + w[mm] * _interp_at(x2, pen, lo, dx, shape, strides, per, i0, i1, th,
+                                         live)
         if keep:
             for a in range(n):
                 path[mm - 1, a, i] = x[a]
@@ -181,20 +190,22 @@ def _scratch(n, m):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(nogil=True, error_model="numpy")
-def _q(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, path, V, gamma, bad):  # type: ignore[no-untyped-def]
+def _q(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, live, path, V, gamma, bad):  # type: ignore[no-untyped-def]
     """The Q-value ``b(act) + gamma (I V)(y(act))`` of node ``i`` (non-finite path:
     ``bad[i]`` set, inf returned)."""
-    run, pv, b = _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, path, False)
+    run, pv, b = _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, live, path,
+                         False)
     if b != 0:
         if bad[i] == 0 or b < bad[i]:
             bad[i] = b
         return np.inf
     lo, dx, shape, strides, per = gk
     x2, i0, i1, th = sk[1], sk[9], sk[10], sk[11]
-    return run + pv + gamma * _interp_at(x2, V, lo, dx, shape, strides, per, i0, i1, th)
+    return run + pv + gamma * _interp_at(x2, V, lo, dx, shape, strides, per, i0, i1, th,
+                                         live[:0])
 
 
-def _paths_py(rhs, nominal, p, X, A, c, gk, bk, pen, any_pen, path, keep, run, pv, Y, bad,  # type: ignore[no-untyped-def]
+def _paths_py(rhs, nominal, p, X, A, c, gk, bk, pen, any_pen, live, path, keep, run, pv, Y, bad,  # type: ignore[no-untyped-def]
               j0, j1):
     n, m = X.shape[0], A.shape[0]
     sk = _scratch(n, m)
@@ -203,7 +214,8 @@ def _paths_py(rhs, nominal, p, X, A, c, gk, bk, pen, any_pen, path, keep, run, p
     for i in range(j0, j1):
         for q in range(m):
             act[q] = A[q, i]
-        r_, p_, b = _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, path, keep)
+        r_, p_, b = _path(rhs, nominal, p, X, i, act, c, gk, bk, sk, pen, any_pen, live, path,
+                             keep)
         run[i] = r_
         pv[i] = p_
         bad[i] = b
@@ -211,7 +223,7 @@ def _paths_py(rhs, nominal, p, X, A, c, gk, bk, pen, any_pen, path, keep, run, p
             Y[a, i] = x[a]
 
 
-def _lattice_py(rhs, nominal, p, X, A, qcur, alo, ahi, frac, c, gk, bk, pen, any_pen, path,  # type: ignore[no-untyped-def]
+def _lattice_py(rhs, nominal, p, X, A, qcur, alo, ahi, frac, c, gk, bk, pen, any_pen, live, path,  # type: ignore[no-untyped-def]
                 V, gamma, best, qbest, bad, j0, j1):
     """The lattice (itertools.product order, the first input slowest) and the action 0
     (deviation mode) per node: ``best``, ``qbest`` (strict improvement over ``qcur``)."""
@@ -236,7 +248,7 @@ def _lattice_py(rhs, nominal, p, X, A, qcur, alo, ahi, frac, c, gk, bk, pen, any
             else:
                 for q in range(m):
                     cand[q] = 0.0
-            qc = _q(rhs, nominal, p, X, i, cand, c, gk, bk, sk, pen, any_pen, path, V, gamma,
+            qc = _q(rhs, nominal, p, X, i, cand, c, gk, bk, sk, pen, any_pen, live, path, V, gamma,
                     bad)
             if qc < qb:
                 qb = qc
@@ -247,7 +259,7 @@ def _lattice_py(rhs, nominal, p, X, A, qcur, alo, ahi, frac, c, gk, bk, pen, any
         qbest[i] = qb
 
 
-def _golden_py(rhs, nominal, p, X, A, qcur, left, right, its, c, gk, bk, pen, any_pen, path,  # type: ignore[no-untyped-def]
+def _golden_py(rhs, nominal, p, X, A, qcur, left, right, its, c, gk, bk, pen, any_pen, live, path,  # type: ignore[no-untyped-def]
                V, gamma, best, qbest, out, bad, j0, j1):
     """Golden section per input axis in ``[left, right]`` (``its[k]`` iterations, as the
     numpy path's global count), then the monotone acceptance test into ``out``."""
@@ -268,9 +280,11 @@ def _golden_py(rhs, nominal, p, X, A, qcur, left, right, its, c, gk, bk, pen, an
             for q in range(m):
                 ac[q] = bq[q]
             ac[k] = cc
-            fc = _q(rhs, nominal, p, X, i, ac, c, gk, bk, sk, pen, any_pen, path, V, gamma, bad)
+            fc = _q(rhs, nominal, p, X, i, ac, c, gk, bk, sk, pen, any_pen, live, path, V,
+                    gamma, bad)
             ac[k] = d
-            fd = _q(rhs, nominal, p, X, i, ac, c, gk, bk, sk, pen, any_pen, path, V, gamma, bad)
+            fd = _q(rhs, nominal, p, X, i, ac, c, gk, bk, sk, pen, any_pen, live, path, V,
+                    gamma, bad)
             for _ in range(its[k]):
                 go_left = fc < fd
                 if go_left:
@@ -280,7 +294,7 @@ def _golden_py(rhs, nominal, p, X, A, qcur, left, right, its, c, gk, bk, pen, an
                     lft = cc
                     new = lft + r * (rgt - lft)
                 ac[k] = new
-                fn = _q(rhs, nominal, p, X, i, ac, c, gk, bk, sk, pen, any_pen, path, V,
+                fn = _q(rhs, nominal, p, X, i, ac, c, gk, bk, sk, pen, any_pen, live, path, V,
                         gamma, bad)
                 if go_left:
                     cc, d, fc, fd = new, cc, fn, fc
@@ -360,6 +374,15 @@ def why_not(grid: Grid, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array,
     return ""
 
 
+def _live_cells(grid: Grid, table: Array) -> NDArray[np.bool_]:
+    """The nodes that are the lower corner of a cell with a nonzero ``table`` value
+    (conservative: a superset, the axes rolled)."""
+    live = (table != 0).reshape(grid.shape)
+    for k in range(grid.ndim):
+        live = live | np.roll(live, -1, axis=k)
+    return np.ascontiguousarray(live.ravel())
+
+
 class CompiledChain:
     """The chain's paths and the improvement in the compiled kernels (module doc).
 
@@ -389,6 +412,7 @@ class CompiledChain:
         self.X = np.ascontiguousarray(grid.points().reshape(grid.ndim, -1))
         self.pen = np.ascontiguousarray(pen.ravel(), dtype=float)
         self.any_pen = bool(np.any(self.pen != 0))
+        self.live = _live_cells(grid, self.pen)
         self.gamma = float(gamma)
         per = np.asarray(grid.periodic, dtype=np.bool_)
         self.c = (np.ascontiguousarray(cost.R, dtype=float), np.ascontiguousarray(lo),
@@ -429,7 +453,7 @@ class CompiledChain:
         bad = np.zeros(N, dtype=np.int64)
         path = np.empty((self.M if keep else 0, n, N if keep else 0))
         self._tasks(_paths_kernel, self.rhs, self.nominal, self.p, self.X, A, self.c, self.gk,
-                    self.bk, self.pen, self.any_pen, path, keep, run, pv, Y, bad)
+                    self.bk, self.pen, self.any_pen, self.live, path, keep, run, pv, Y, bad)
         self._raise_bad(bad)
         return run, pv, Y, [path[k] for k in range(path.shape[0])]
 
@@ -441,13 +465,15 @@ class CompiledChain:
         A = np.ascontiguousarray(a, dtype=float)
         Vf = np.ascontiguousarray(V, dtype=float).ravel()
         qc = np.ascontiguousarray(q_cur, dtype=float)
-        alo_c, ahi_c = np.ascontiguousarray(alo, dtype=float), np.ascontiguousarray(ahi, dtype=float)
+        alo_c = np.ascontiguousarray(alo, dtype=float)
+        ahi_c = np.ascontiguousarray(ahi, dtype=float)
         frac = np.linspace(0.0, 1.0, n_candidates)
         best, qbest = np.empty((m, N)), np.empty(N)
         bad = np.zeros(N, dtype=np.int64)
         nopath = np.empty((0, n, 0))
         self._tasks(_lattice_kernel, self.rhs, self.nominal, self.p, self.X, A, qc, alo_c,
-                    ahi_c, frac, self.c, self.gk, self.bk, self.pen, self.any_pen, nopath, Vf,
+                    ahi_c, frac, self.c, self.gk, self.bk, self.pen, self.any_pen, self.live,
+                    nopath, Vf,
                     self.gamma, best, qbest, bad)
         self._raise_bad(bad)
         # the golden brackets and the numpy path's global iteration count per axis
@@ -462,7 +488,8 @@ class CompiledChain:
                                       / math.log(GOLDEN)))
         out = np.empty((m, N))
         self._tasks(_golden_kernel, self.rhs, self.nominal, self.p, self.X, A, qc, left, right,
-                    its, self.c, self.gk, self.bk, self.pen, self.any_pen, nopath, Vf,
+                    its, self.c, self.gk, self.bk, self.pen, self.any_pen, self.live,
+                    nopath, Vf,
                     self.gamma, best, qbest, out, bad)
         self._raise_bad(bad)
         return out
