@@ -2,6 +2,7 @@
 
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -9,6 +10,7 @@ from densafe.errors import InvalidInput
 from densafe.grid import Grid
 from densafe.hjb.semilagrangian import _Chain, interpolate_values, solve_hjb_sl
 from densafe.problem import ControlAffine, QuadraticCost
+from densafe.verify import CompiledSystem
 
 
 def _lqr_1d(n):
@@ -203,3 +205,146 @@ def test_periodic_transport_against_the_closed_form():
     order = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert np.all(order > 1.8), (errs, order)
     assert errs[-1] < 3e-4, errs
+
+
+# ------------------------------------------------------------ the compiled path kernel
+@numba.njit(cache=True)
+def _pend_rhs(x, u, p, out):
+    out[0] = x[1] + p[2] * u[1]
+    out[1] = -np.sin(x[0]) - p[3] * x[1] + u[0]
+
+
+@numba.njit(cache=True)
+def _pend_u0(x, p, out):
+    out[0] = -p[0] * x[1] - 0.2 * np.sin(x[0])
+    out[1] = -p[1] * np.sin(x[0])
+
+
+@numba.njit(cache=True)
+def _pend_dist(x, p):
+    return 1.2 - x[1]
+
+
+def _pendulum():
+    """A damped pendulum on a periodic angle with two inputs (torque, a drift on the
+    angle), its compiled parts, and eq. (26)'s cost with u0; danger: omega >= 1.2."""
+    p = np.array([0.5, 0.3, 0.2, 0.1])
+    cs = CompiledSystem(rhs=_pend_rhs, nominal=_pend_u0, distance=_pend_dist, p=p)
+    g = Grid(lo=[-math.pi, -2.0], hi=[math.pi, 2.0], shape=[24, 17], periodic=[True, False])
+
+    def dyn(x, u):
+        return np.stack([x[1] + p[2] * u[1], -np.sin(x[0]) - p[3] * x[1] + u[0]])
+
+    def u0(x):
+        return np.stack([-p[0] * x[1] - 0.2 * np.sin(x[0]), -p[1] * np.sin(x[0])])
+
+    danger = g.points()[1] >= 1.2
+    kw = dict(dynamics=dyn, kappa=0.7, u_lo=[-1.0, -0.5], u_hi=[1.0, 0.5], danger=danger,
+              sigma=30.0, solver="direct", n_candidates=5)
+    return g, cs, QuadraticCost(R=[[1.0, 0.2], [0.2, 2.0]], reference=u0), kw
+
+
+@pytest.mark.parametrize("mode", ["deviation", "constant"])
+def test_compiled_kernel_agrees_with_numpy(mode):
+    """The same chain through the compiled kernel and through numpy (a periodic axis, two
+    inputs, a coupled R, the penalty interpolated along the paths, both action modes):
+    the same policy iterations, V, policy, step costs and paths to 1e-10, and the policy
+    iteration stays monotone."""
+    g, cs, cost, kw = _pendulum()
+    runs = {}
+    for engine in ("numpy", "compiled"):
+        vals = []
+        runs[engine] = (solve_hjb_sl(g, cost=cost, mode=mode, compiled=cs, engine=engine,
+                                     callback=lambda i, V, u: vals.append(V.copy()), **kw),
+                        vals)
+    a, b = runs["numpy"][0], runs["compiled"][0]
+    assert a.engine == "numpy" and b.engine == "compiled" and b.engine_note == ""
+    assert a.converged and b.converged, (a.message, b.message)
+    assert a.iterations == b.iterations >= 3
+    scale = 1.0 + float(np.max(np.abs(a.value)))
+    assert float(np.max(np.abs(a.value - b.value))) <= 1e-10 * scale
+    assert float(np.max(np.abs(a.policy - b.policy))) <= 1e-10
+    assert float(np.max(np.abs(a.action - b.action))) <= 1e-10
+    assert float(np.max(np.abs(a.running - b.running))) <= 1e-10 * scale
+    assert float(np.max(np.abs(a.penalty - b.penalty))) <= 1e-10 * scale
+    assert float(np.max(np.abs(a.penalty))) > 0  # the penalty reached the paths
+    for pa, pb in zip(a.path, b.path, strict=True):
+        assert float(np.max(np.abs(pa - pb))) <= 1e-12
+    for va, vb in zip(runs["numpy"][1], runs["compiled"][1], strict=True):
+        assert float(np.max(np.abs(va - vb))) <= 1e-10 * scale
+    vals = runs["compiled"][1]
+    for v0, v1 in zip(vals, vals[1:], strict=False):  # Howard: V_{k+1} <= V_k node by node
+        assert np.all(v1 <= v0 + 1e-9 * scale)
+    assert b.increase <= 1e-9 * scale
+
+
+def test_compiled_kernel_falls_back_where_it_does_not_fit():
+    """A state cost, a reference other than the compiled nominal or a compiled rhs other
+    than the dynamics: "auto" runs numpy and says why, "compiled" refuses."""
+    g, cs, cost, kw = _pendulum()
+    kw = kw | {"max_iter": 1}
+    with_state = QuadraticCost(R=cost.R, reference=cost.reference,
+                               state_cost=lambda x: x[1] ** 2)
+    other_ref = QuadraticCost(R=cost.R, reference=lambda x: 0.9 * cost.reference(x))
+    wrong_rhs = CompiledSystem(rhs=_pend_rhs, nominal=_pend_u0, distance=_pend_dist,
+                               p=cs.p * np.array([1.0, 1.0, 2.0, 1.0]))
+    for c, comp, needle in ((with_state, cs, "state cost"), (other_ref, cs, "reference"),
+                            (cost, wrong_rhs, "rhs")):
+        s = solve_hjb_sl(g, cost=c, compiled=comp, **kw)
+        assert s.engine == "numpy" and needle in s.engine_note, s.engine_note
+        with pytest.raises(InvalidInput, match=needle):
+            solve_hjb_sl(g, cost=c, compiled=comp, engine="compiled", **kw)
+    assert solve_hjb_sl(g, cost=cost, **kw).engine_note == "no compiled parts"
+    with pytest.raises(InvalidInput, match="engine"):
+        solve_hjb_sl(g, cost=cost, compiled=cs, engine="fast", **kw)
+    with pytest.raises(InvalidInput, match="compiled"):
+        solve_hjb_sl(g, cost=cost, engine="compiled", **kw)
+
+
+def test_compiled_kernel_names_non_finite_paths():
+    g, cs, cost, kw = _pendulum()
+    bad = CompiledSystem(rhs=_inf_rhs, nominal=_pend_u0, distance=_pend_dist, p=cs.p)
+
+    def dyn(x, u):
+        out = kw["dynamics"](x, u)
+        out[1] = np.where(x[1] > 1.5, np.inf, out[1])
+        return out
+
+    for engine in ("numpy", "compiled"):
+        with pytest.raises(InvalidInput, match="not finite after 1 substeps"):
+            solve_hjb_sl(g, cost=cost, compiled=bad, engine=engine,
+                         **(kw | {"dynamics": dyn, "dt": 0.2, "substeps": 2}))
+
+
+@numba.njit(cache=True)
+def _inf_rhs(x, u, p, out):
+    _pend_rhs(x, u, p, out)
+    if x[1] > 1.5:
+        out[1] = np.inf
+
+
+def test_synthesis_primal_setting_builds_the_semi_lagrangian_engine():
+    """`primal = "semi-lagrangian"` runs Algorithm 1 on SemiLagrangianEngine(cfl =
+    primal_cfl): the same iterates as that engine passed by hand, and the result's
+    settings say so; the upwind primal's `hjb_settings` are refused with it."""
+    from densafe.hjb import HJBSettings
+    from densafe.sl_engine import SemiLagrangianEngine
+    from densafe.synthesis import synthesize
+
+    prob = _planar()
+    grid = Grid([-2, -1.5], [2, 1.5], (33, 25))
+    kw = dict(max_iter=2, optimality_solves=0, progress=False,
+              density_options=dict(n_trajectories=300, t_s=0.05))
+    res = synthesize(prob, grid, primal="semi-lagrangian", primal_cfl=3.0, **kw)
+    ref = synthesize(prob, grid, engine=SemiLagrangianEngine(prob, grid, cfl=3.0), **kw)
+    assert res.settings["primal"] == "semi-lagrangian" and res.settings["primal_cfl"] == 3.0
+    assert res.settings["primal_options"]["cfl"] == 3.0
+    assert res.settings["primal_engine"] == "numpy"  # plain callables: no compiled parts
+    assert np.array_equal(res.value, ref.value) and np.array_equal(res.policy, ref.policy)
+    up = synthesize(prob, grid, **kw)
+    assert up.settings["primal"] == "upwind" and "primal_options" not in up.settings
+    assert not np.array_equal(up.value, res.value)
+    with pytest.raises(InvalidInput, match="hjb_settings"):
+        synthesize(prob, grid, primal="semi-lagrangian", hjb_settings=HJBSettings(), **kw)
+    with pytest.raises(InvalidInput, match="primal"):
+        synthesize(prob, grid, primal="sl", **kw)

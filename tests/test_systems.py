@@ -168,7 +168,7 @@ def test_hjb_modules_import_downwards():
     layers = ["densafe.hjb._sweeps", "densafe.hjb.operator", "densafe.hjb.stencil",
               "densafe.hjb.multigrid",
               "densafe.hjb.linsolve", "densafe.hjb.compact", "densafe.hjb.improve",
-              "densafe.hjb.solver", "densafe.hjb.semilagrangian"]
+              "densafe.hjb.solver", "densafe.hjb.sl_kernel", "densafe.hjb.semilagrangian"]
     g = _graph()
     for mod in layers:
         assert mod in g, f"{mod} is missing"

@@ -364,7 +364,10 @@ def why_not(grid: Grid, dynamics: Dynamics, cost: Cost, lo: Array, hi: Array,
     for j in range(idx.size):
         xj = np.ascontiguousarray(X[:, j])
         rhs(xj, np.ascontiguousarray(U[:, j]), p, out)
-        if not np.all(np.abs(out - F[:, j]) <= 1e-9 * np.maximum(1.0, np.abs(F[:, j]))):
+        with np.errstate(invalid="ignore"):  # inf == inf agrees (the paths then fail)
+            same = (out == F[:, j]) | (np.abs(out - F[:, j])
+                                       <= 1e-9 * np.maximum(1.0, np.abs(F[:, j])))
+        if not np.all(same):
             return f"the compiled rhs differs from `dynamics` at node {int(idx[j])}"
         if ref is not None:
             nominal(xj, p, uo)
