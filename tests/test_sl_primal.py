@@ -255,7 +255,8 @@ def test_compiled_kernel_agrees_with_numpy(mode):
     for engine in ("numpy", "compiled"):
         vals = []
         runs[engine] = (solve_hjb_sl(g, cost=cost, mode=mode, compiled=cs, engine=engine,
-                                     callback=lambda i, V, u: vals.append(V.copy()), **kw),
+                                     callback=lambda i, V, u, vals=vals: vals.append(V.copy()),
+                                     **kw),
                         vals)
     a, b = runs["numpy"][0], runs["compiled"][0]
     assert a.engine == "numpy" and b.engine == "compiled" and b.engine_note == ""
