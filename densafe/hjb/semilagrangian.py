@@ -40,6 +40,10 @@ golden-section search per input axis within the lattice cells beside the best on
 takes the new action only when its Q-value is lower than the current action's by more than
 rounding, so every improvement is monotone (``V_{k+1} <= V_k`` node by node, Howard) and
 the iteration ends when no node's action moves by more than ``policy_tol`` of the range.
+With the system's compiled parts (``compiled``) and eq. (26)'s cost, the paths and the
+whole improvement of each node run in the compiled kernels of :mod:`densafe.hjb.sl_kernel`
+(the same arithmetic, nothing of size ``candidates x nodes`` stored); otherwise, and with
+``engine = "numpy"``, in the vectorized numpy code below.
 
 Consistency: the local error of a step is ``O(h^4)`` (RK4) + ``O(dt^2)`` (the action frozen
 over the step) + ``O(dx^2)`` (interpolation), i.e. ``O(dt + dx^2 / dt)`` globally; with
