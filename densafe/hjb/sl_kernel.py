@@ -41,7 +41,7 @@ from densafe.grid import Grid
 from densafe.problem import Cost, Dynamics, QuadraticCost
 from densafe.tasks import run_tasks, thread_count
 
-__all__ = ["CompiledChain", "compiled_chain", "PARALLEL", "CHECK_NODES"]
+__all__ = ["CompiledChain", "compiled_chain", "why_not", "PARALLEL", "CHECK_NODES"]
 
 Array = NDArray[np.float64]
 
