@@ -355,17 +355,24 @@ _REGION_KERNEL = cached(_region_kernel)  # on disk, keyed by what rhs, nominal, 
 
 def _compiled_region_ok(problem: SafeControlProblem, compiled: Any, grid: Grid) -> bool:
     """Whether the compiled region test computes the numpy one: the system's compiled
-    parts, a cost ``|u - u0|^2_R`` (no state cost) whose ``u0`` is the compiled nominal,
-    and a problem whose danger set is ``distance < 0`` (it has a distance; a robot with a
-    grid margin has none)."""
-    from densafe.problem import QuadraticCost
-    from densafe.verify import CompiledSystem, _reference_is_compiled
+    parts with a compiled distance, a cost ``|u - u0|^2_R`` (no state cost) whose ``u0`` is
+    the compiled nominal and a compiled rhs equal to the dynamics (both compared on nodes of
+    the grid, :func:`densafe.hjb.sl_kernel.why_not`), and a problem whose danger set is
+    ``distance < 0`` (it has a distance; a robot with a grid margin has none)."""
+    from densafe.hjb.sl_kernel import why_not
 
-    cost = problem.cost
-    return (isinstance(compiled, CompiledSystem) and isinstance(cost, QuadraticCost)
-            and cost.state_cost is None and cost.reference is not None
-            and problem.distance is not None
-            and _reference_is_compiled(cost, compiled, grid.ndim, grid))
+    if compiled is None or problem.distance is None:
+        return False
+    if not hasattr(getattr(compiled, "distance", None), "py_func"):
+        return False
+    if getattr(problem.cost, "reference", None) is None:
+        return False
+    try:
+        reason = why_not(grid, problem.dynamics, problem.cost, problem.u_lo, problem.u_hi,
+                         compiled)
+    except (TypeError, ValueError):  # not compiled parts of the expected kind
+        return False
+    return reason == ""
 
 
 def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bool_],
