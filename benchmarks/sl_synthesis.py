@@ -38,6 +38,8 @@ def main() -> None:
     if sc.synthesis.density == "kde" and rr.compiled is not None:
         opts.setdefault("compiled", rr.compiled)
     eng_opts = {} if args.cfl is None else {"cfl": args.cfl}
+    if rr.compiled is not None:  # the compiled path kernel, as `densafe run` builds it
+        eng_opts["compiled"] = rr.compiled
     t0 = time.perf_counter()
     res = synthesize(rr.problem, rr.grid, sc.synthesis, density_options=opts, progress=False,
                      engine=SemiLagrangianEngine(rr.problem, rr.grid, **eng_opts),
