@@ -129,9 +129,10 @@ class RunSummary:
         bounded axis; became non-finite; met the goal test.
     left_side : ndarray of int, shape (N,)
         Where a run first left the grid's box: ``2 k`` below ``lo[k]``, ``2 k + 1`` above
-        ``hi[k]`` (the lowest such axis of that state), ``-1`` for runs that never left.
+        ``hi[k]`` (the lowest such axis of that state), ``-1`` for runs that never left
+        (or, in a summary built without it, whose exit is not known: the default).
     t_left : ndarray, shape (N,)
-        When it first left (0: it started outside; -1 if never).
+        When it first left (0: it started outside; -1 if never or not known: the default).
     t_unsafe : ndarray, shape (N,)
         First time in ``X_d`` (-1 if never).
     cost : ndarray, shape (N,)
@@ -149,8 +150,15 @@ class RunSummary:
     t_unsafe: Array
     cost: Array
     final: Array
-    left_side: NDArray[np.int64]
-    t_left: Array
+    left_side: NDArray[np.int64] = None  # type: ignore[assignment]  # filled in below
+    t_left: Array = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        n = np.shape(self.unsafe)[-1]
+        if self.left_side is None:  # a summary built by hand (before these fields)
+            object.__setattr__(self, "left_side", np.full(n, -1, dtype=np.int64))
+        if self.t_left is None:
+            object.__setattr__(self, "t_left", np.full(n, -1.0))
 
     @staticmethod
     def concatenate(parts: list[RunSummary]) -> RunSummary:
