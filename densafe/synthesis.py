@@ -1277,6 +1277,12 @@ def _result(run: _Run, state: LoopState, k0: int, t_start: float) -> SynthesisRe
         raise InvalidInput("the checkpoint holds no iterate to return: resume with a larger "
                          "`max_iter`")
     converged = it.safe
+    # the last checkpoint is written: of the loop's arrays only the returned iterate's are
+    # needed now (the others, 5 grid fields when it is not the last, would be held
+    # through the optimality report's adjoint and solves, the run's peak of memory)
+    state.best = state.last = it
+    state.value = state.policy = state.base = None
+    state.sigma = it.sigma
     opt: dict[str, Any] = {}
     if converged and st.optimality_solves > 0:
         first = state.history[0] if state.history else {}
