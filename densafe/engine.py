@@ -26,7 +26,7 @@ from densafe.density.rollout import closed_loop, horizon_steps, rollout
 from densafe.errors import InvalidInput
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings, solve_hjb
-from densafe.integrators import rk4_stage, rk4_step, rk4_update
+from densafe.integrators import rk4_stage, rk4_update
 from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
 from densafe.supply import as_generator
@@ -145,9 +145,15 @@ class SerialEngine(Engine):
         self.problem, self.grid, self.hjb_settings = problem, grid, hjb_settings
         self.danger = problem.danger_mask(grid)
         self.phi = problem.supply.on_grid(grid)
-        self.x = grid.points()
         self.known: NDArray[np.bool_] | None = None
         self.known_policy: Array | None = None
+
+    @property
+    def x(self) -> Array:  # type: ignore[override]
+        """The node coordinates, made each time they are asked for: kept, they were
+        ``8 n`` bytes per node held through every solve (32 for the Segway), for a few
+        cost evaluations between the solves."""
+        return self.grid.points()
 
     def set_known(self, region: NDArray[np.bool_]) -> None:
         """Solve with ``region`` as a Dirichlet region where ``V = 0`` and ``u = u0``
@@ -264,33 +270,40 @@ def check_sampling_before_start(problem: SafeControlProblem, grid: Grid, t_s: fl
 
 # ------------------------------------------------------------------ where u0 is optimal
 _REGION_CHUNK = 1 << 16  # nodes simulated at once by nominal_region
+#: The shortest step (over the cap) the region's step halving goes down to: a state whose
+#: RK4 step still jumps more than half a cell there is not in the region.
+_REGION_MIN_STEP = 2.0 ** -30
 
 @numba.njit(error_model="numpy", nogil=True)
 def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
-                   periodic, blo, bhi, near, u_lo, u_hi, R, cost_tol, dt, steps, out):
+                   periodic, blo, bhi, near, u_lo, u_hi, R, cost_tol, cap, horizon,
+                   min_step, out):
     """:func:`nominal_region`'s test for the nodes ``start .. stop - 1``, one node at a
     time, with the system's compiled ``rhs``, ``nominal`` and ``distance``: RK4 of u0's
-    clipped closed loop, every state (the node's included) checked for a zero running cost
-    ``(clip(u0) - u0)^T R (clip(u0) - u0) <= cost_tol``, finite, in the box on bounded
-    axes (periodic ones wrap), nearest node not in ``near``, ``distance >= 0``."""
+    clipped closed loop for ``horizon``, every state (the node's included) checked for a
+    zero running cost ``(clip(u0) - u0)^T R (clip(u0) - u0) <= cost_tol``, finite, in the
+    box on bounded axes (periodic ones wrap), nearest node not in ``near``, ``distance >=
+    0``; each step the numpy path's: ``min(cap, time left)``, at most half a cell at the
+    state's own speed, halved while the step moves the state more than half a cell on
+    some axis (down to ``min_step``: then the node is out)."""
     n = lo.shape[0]
     m = u_lo.shape[0]
     x = np.empty(n)
     xs = np.empty(n)
+    xn = np.empty(n)
     k1 = np.empty(n)
     k2 = np.empty(n)
     k3 = np.empty(n)
     k4 = np.empty(n)
     u = np.empty(m)
-    hh = 0.5 * dt
-    h6 = dt / 6.0
     for node in range(start, stop):
         rem = node
         for a in range(n - 1, -1, -1):  # C order: the last axis varies fastest
             x[a] = lo[a] + (rem % shape[a]) * dx[a]
             rem //= shape[a]
         ok = True
-        for step in range(steps + 1):
+        left = horizon
+        while True:
             # the state's test (the numpy path's `clean`)
             near_at = 0
             for a in range(n):
@@ -321,25 +334,46 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
             if not q <= cost_tol:
                 ok = False
                 break
-            if step == steps:
+            if left <= 0.0:
                 break
-            for st in range(4):  # RK4 of x' = F(x, clip(u0(x)))
-                for a in range(n):
-                    xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, dt)
-                if st > 0:
-                    nominal(xs, p, u)
-                for j in range(m):
-                    u[j] = min(max(u[j], u_lo[j]), u_hi[j])
-                if st == 0:
-                    rhs(xs, u, p, k1)
-                elif st == 1:
-                    rhs(xs, u, p, k2)
-                elif st == 2:
-                    rhs(xs, u, p, k3)
-                else:
-                    rhs(xs, u, p, k4)
+            for j in range(m):
+                u[j] = min(max(u[j], u_lo[j]), u_hi[j])
+            rhs(x, u, p, k1)
+            speed = 0.0
             for a in range(n):
-                v = rk4_update(x[a], k1[a], k2[a], k3[a], k4[a], h6)
+                speed = max(speed, abs(k1[a]) / dx[a])
+            h = min(left, cap)
+            if speed * h > 0.5:
+                h = 0.5 / speed
+            while True:
+                hh = 0.5 * h
+                for st in range(1, 4):  # RK4 of x' = F(x, clip(u0(x)))
+                    for a in range(n):
+                        xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, h)
+                    nominal(xs, p, u)
+                    for j in range(m):
+                        u[j] = min(max(u[j], u_lo[j]), u_hi[j])
+                    if st == 1:
+                        rhs(xs, u, p, k2)
+                    elif st == 2:
+                        rhs(xs, u, p, k3)
+                    else:
+                        rhs(xs, u, p, k4)
+                h6 = h / 6.0
+                within = True
+                for a in range(n):
+                    xn[a] = rk4_update(x[a], k1[a], k2[a], k3[a], k4[a], h6)
+                    if not abs(xn[a] - x[a]) <= 0.5 * dx[a]:
+                        within = False
+                if within or h < min_step:
+                    break
+                h *= 0.5
+            if not within:
+                ok = False
+                break
+            left = 0.0 if h == left else left - h
+            for a in range(n):
+                v = xn[a]
                 if periodic[a] and math.isfinite(v):
                     L = bhi[a] - blo[a]
                     y = (v - blo[a]) - L * math.floor((v - blo[a]) / L)
@@ -389,8 +423,9 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     diffused cost bends ``u*`` away from ``u0`` far from ``X_d``. These nodes are given to
     :func:`densafe.solve_hjb` as a Dirichlet region (``known``).
 
-    A node is in the region when RK4 of ``x' = F(x, u0(x))`` from it, with steps of at
-    most half a cell per axis, for the horizon ``T`` with ``exp(-kappa T) = tail``:
+    A node is in the region when RK4 of ``x' = F(x, u0(x))`` from it, for the horizon
+    ``T`` with ``exp(-kappa T) = tail``, with steps that move no state more than half a
+    cell on any axis:
 
     - keeps ``C(x, u0(x)) <= cost_tol`` (``u0`` unsaturated, no state cost);
     - stays in the grid's box (bounded axes);
@@ -399,6 +434,21 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
 
     Beyond ``T`` the value there is at most ``tail`` times the largest value, which is
     what the Dirichlet value 0 neglects.
+
+    The step is chosen per state (:func:`_region_step`): ``min(cap, time left)``,
+    shortened to half a cell at the state's own speed ``max_k |F_k(x)| / dx_k``, and halved
+    while the RK4 step still moves the state more than half a cell on some axis (a later
+    stage faster than the first). So consecutive states of a loop are at most half a cell
+    apart per axis, measured on the step itself (the single global step it replaces, half
+    a cell at the fastest speed at any node, bounded the jumps only through the nodes'
+    speeds), and every state is tested: the half cell added to ``margin`` covers the path
+    between them as before. The cap is ``min(1 / L, T / 50)``, ``L`` the closed loop's
+    largest change over one cell at the nodes in cells per unit time (``max_k sum_j
+    |F_k(x + dx_j e_j) - F_k(x)| / dx_k``): a Lipschitz bound in cell units, under which
+    RK4 is stable and accurate (``h L <= 1``) where the loop is slow, e.g. near its
+    equilibrium. On the Segway (three spacings of margin) this cuts the steps of a region
+    node from 2337 to a few hundred and changes 0.3% of the region's nodes at 570k nodes
+    (BENCHMARKS.md).
 
     With ``compiled`` (the system's :class:`~densafe.verify.CompiledSystem`), a cost
     without state cost whose reference is its compiled nominal, and a problem with a
@@ -441,15 +491,23 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
 
     chunks = [(i, min(i + _REGION_CHUNK, grid.size)) for i in range(0, grid.size,
                                                                       _REGION_CHUNK)]
-    rate = max(float(np.max(np.abs(closed(nodes(*c))) / grid.spacing[:, None]))
-               for c in chunks)
-    if not np.isfinite(rate):
+    cells = grid.spacing[:, None]
+    lip = 0.0  # the closed loop's change over one cell, in cells per unit time
+    for c in chunks:
+        x0 = nodes(*c)
+        f0 = closed(x0)
+        change = np.zeros(x0.shape[1])
+        for j in range(grid.ndim):
+            xj = x0.copy()
+            xj[j] += grid.spacing[j]
+            change += np.max(np.abs(closed(xj) - f0) / cells, axis=0)
+        lip = max(lip, float(np.max(change)))
+    if not np.isfinite(lip):
         return None
     T = math.log(1.0 / tail) / problem.kappa
-    dt = min(0.5 / rate if rate > 0 else T, T / 50)
-    steps = int(math.ceil(T / dt))
+    cap = min(1.0 / lip if lip > 0 else T, T / 50)
     if compiled is not None and _compiled_region_ok(problem, compiled, grid):
-        return _region_compiled(problem, grid, compiled, near, cost_tol, dt, steps)
+        return _region_compiled(problem, grid, compiled, near, cost_tol, cap, T)
     glo, ghi = grid.lo[:, None], grid.hi[:, None]
     bounded = ~np.asarray(grid.periodic, bool)
 
@@ -466,17 +524,57 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     for start, stop in chunks:  # the nodes in chunks: memory independent of the grid
         x = nodes(start, stop)
         alive = np.arange(start, stop)
-        for step in range(steps + 1):
+        left = np.full(stop - start, T)  # the horizon still to run, per state
+        while True:
             uc = nominal(x)  # u0 at the states: the cost test, then RK4's first stage
             keep = clean(x, uc)
-            alive, x, uc = alive[keep], x[:, keep], uc[:, keep]
-            if step == steps or alive.size == 0:
+            done = keep & (left <= 0.0)
+            region[alive[done]] = True
+            keep &= ~done
+            alive, x, uc, left = alive[keep], x[:, keep], uc[:, keep], left[keep]
+            if alive.size == 0:
                 break
-            x = rk4_step(closed, x, dt, np.asarray(dyn(x, uc), dtype=float))
-            if grid.any_periodic:
-                x = grid.wrap(x)
-        region[alive] = True
+            k1 = np.asarray(dyn(x, uc), dtype=float)
+            xn, h = _region_step(closed, x, k1, left, cap, grid.spacing)
+            left = np.where(h == left, 0.0, left - h)
+            x = grid.wrap(xn) if grid.any_periodic else xn
     return region.reshape(grid.shape)
+
+
+def _region_step(closed: Any, x: Array, k1: Array, left: Array, cap: float,
+                 spacing: Array) -> tuple[Array, Array]:
+    """One step of :func:`nominal_region`'s loops (numpy; the kernel's own arithmetic).
+
+    Each state ``x[:, i]`` (first stage ``k1[:, i]`` of ``closed``) steps by
+    ``h = min(left, cap)``, shortened to half a cell at its own speed (``max_k |k1_k| /
+    dx_k``), and halved while the RK4 step moves it more than half a cell on some axis;
+    one that does so still at ``h < 2^-30 cap`` (or whose step is not finite) gets NaN,
+    which the region's test rejects. Returns the new states (not wrapped) and ``h``."""
+    cells = np.asarray(spacing, dtype=float)[:, None]
+    half = 0.5 * cells
+
+    def rk4(xs: Array, h: Array, f1: Array) -> Array:  # RK4 with a step per state
+        hh = 0.5 * h
+        k2 = closed(xs + hh * f1)
+        k3 = closed(xs + hh * k2)
+        k4 = closed(xs + h * k3)
+        out: Array = xs + (h / 6.0) * (f1 + 2.0 * (k2 + k3) + k4)
+        return out
+
+    speed = np.max(np.abs(k1) / cells, axis=0)  # cells per unit time
+    h = np.minimum(left, cap)
+    fast = speed * h > 0.5
+    h[fast] = 0.5 / speed[fast]
+    xn = rk4(x, h[None, :], k1)
+    idx = np.flatnonzero(~np.all(np.abs(xn - x) <= half, axis=0))  # NaN counts as a jump
+    while idx.size:  # a later stage ran faster: halve the step there
+        short = h[idx] < _REGION_MIN_STEP * cap
+        xn[:, idx[short]] = np.nan  # no step keeps it within half a cell: out
+        idx = idx[~short]
+        h[idx] *= 0.5
+        xn[:, idx] = rk4(x[:, idx], h[None, idx], k1[:, idx])
+        idx = idx[~np.all(np.abs(xn[:, idx] - x[:, idx]) <= half, axis=0)]
+    return xn, h
 
 
 #: Nodes per task of the compiled region test (the tasks are shared out among threads).
@@ -484,8 +582,8 @@ _REGION_TASK = 1 << 12
 
 
 def _region_compiled(problem: SafeControlProblem, grid: Grid, compiled: Any,
-                     near: NDArray[np.bool_], cost_tol: float, dt: float,
-                     steps: int) -> NDArray[np.bool_]:
+                     near: NDArray[np.bool_], cost_tol: float, cap: float,
+                     horizon: float) -> NDArray[np.bool_]:
     from densafe.problem import QuadraticCost
     from densafe.tasks import run_tasks, thread_count
 
@@ -505,7 +603,7 @@ def _region_compiled(problem: SafeControlProblem, grid: Grid, compiled: Any,
         _REGION_KERNEL(compiled.rhs, compiled.nominal, compiled.distance, p,
                        t * _REGION_TASK, min((t + 1) * _REGION_TASK, grid.size), lo, dx,
                        shape, strides, periodic, blo, bhi, near_flat, *args, float(cost_tol),
-                       float(dt), int(steps), out)
+                       float(cap), float(horizon), _REGION_MIN_STEP * float(cap), out)
 
     run_tasks(task, ntask, thread_count(None))
     return out.reshape(grid.shape)

@@ -213,3 +213,48 @@ def test_the_compiled_region_is_the_numpy_region_node_for_node(name):
         wide = load_scenario("segway", ["grid.shape=[25, 8, 10, 8]",
                                         "system.params.margin=0.04"]).resolve()
         assert not _compiled_region_ok(wide.problem, wide.compiled, wide.grid)
+
+
+def test_the_step_moves_no_state_more_than_half_a_cell():
+    """The per-state step: half a cell at the state's own speed, capped, and halved while a
+    later RK4 stage is faster (here ``x' = 10 x^2`` speeds up along the step); a state
+    whose step cannot be made short enough (a non-finite rate) is marked NaN."""
+    from densafe.engine import _region_step
+
+    def closed(x):
+        return 10.0 * x ** 2
+
+    dx = np.array([0.05])
+    x = np.array([[1.0, 0.5, 0.01, 0.0, np.inf]])
+    left = np.array([1.0, 1.0, 1.0, 1.0, 1.0])
+    with np.errstate(invalid="ignore"):
+        xn, h = _region_step(closed, x, closed(x), left, 0.2, dx)
+    step = np.abs(xn - x)[0]
+    assert np.all(step[:4] <= 0.025) and np.isnan(xn[0, 4])
+    # x = 1: half a cell at its speed (0.0025) moves it 0.0256 > 0.025: halved once
+    assert h[0] == 0.5 * 0.5 / (10.0 / 0.05)
+    assert h[1] == 0.5 / (10.0 * 0.25 / 0.05) or h[1] == 0.25 / (10.0 * 0.25 / 0.05)
+    # slow states take the cap; the step never exceeds the time left
+    assert h[2] == 0.2 and h[3] == 0.2
+    xn, h = _region_step(closed, x[:, 2:4], closed(x[:, 2:4]), np.array([0.05, 0.0]), 0.2, dx)
+    assert h[0] == 0.05 and h[1] == 0.0
+
+
+def test_the_region_steps_are_fewer_than_the_global_step_and_keep_the_region():
+    """On the 1-D loop x' = -x the per-state step lets the slow states near 0 take the cap,
+    and the region is still exactly the closed form (u0 unsaturated, danger out of reach)."""
+    calls = []
+
+    def counting(x):
+        calls.append(np.asarray(x).shape[-1])
+        return x[0] >= 1.6 - 1e-12
+
+    prob = _problem(counting)
+    n0 = len(calls)  # the problem's own checks and the danger mask
+    region = _region(prob, 0.2)
+    calls = calls[n0:]
+    np.testing.assert_array_equal(region, np.abs(X) <= 1.0 + 1e-9)
+    # the global step was half a cell at the fastest node speed (|u| <= 1: 20 cells/s),
+    # 0.025 s, 277 steps over T = ln(1000) (279 calls); the cap here is 1 / L = 1 s
+    # (L = 1 cell/s per cell) where u0 is unsaturated, min(1, T / 50) = 0.138 s: 74 calls
+    assert len(calls) < 277 / 3
