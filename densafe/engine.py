@@ -191,9 +191,14 @@ class SerialEngine(Engine):
         # the exact transpose of the primal's chain: no drift on the Dirichlet rows (the
         # mass that reaches the region stays there, decaying at kappa; u0 would keep it
         # away from X_d), so <phi_+, V> = <rho, C_u + penalty> holds to the solve
-        p = self.problem
-        drift = np.asarray(p.dynamics(self.x, policy), dtype=float)
-        drift[:, self.known] = 0.0
+        p, known = self.problem, self.known.ravel()
+        flat = policy.reshape(policy.shape[0], -1)
+
+        def drift(x: Array) -> Array:  # x: all nodes, (n, N); made and dropped by the
+            f = np.asarray(p.dynamics(x, flat), dtype=float)  # adjoint before its solve
+            f[:, known] = 0.0
+            return f
+
         return stationary_density(self.grid, drift, None, p.supply, p.kappa,
                                   method="adjoint", **options)
 

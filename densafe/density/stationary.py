@@ -709,16 +709,21 @@ def _drift_on_grid(grid: Grid, dynamics: Any, policy: Any) -> Array:
     return drift
 
 
-def _solve_transposed(grid: Grid, drift: Array, kappa: float, phi: Array, solver: str,
+def _transposed_system(grid: Grid, drift: Array, kappa: float, solver: str) -> Any:
+    """``(kappa I - A_u)^T``: a CSC matrix for the direct solve, else the stencil form."""
+    if solver == "direct" or (solver == "auto" and grid.size <= 20_000):
+        return system_matrix(grid, drift, kappa).T.tocsc()
+    # the HJB step's own solver on the transposed stencil (an M-matrix too)
+    return StencilSystem.from_drift(UpwindStencil(grid), drift, kappa).transpose()
+
+
+def _solve_transposed(grid: Grid, system: Any, phi: Array,
                       rtol: float) -> tuple[Array, dict[str, Any]]:
     b = phi.ravel()
-    if solver == "direct" or (solver == "auto" and grid.size <= 20_000):
-        Mt = system_matrix(grid, drift, kappa).T.tocsc()
-        rho = np.asarray(spla.spsolve(Mt, b))
-        res = float(np.linalg.norm(Mt @ rho - b)) / max(float(np.linalg.norm(b)), 1e-300)
+    if not isinstance(system, StencilSystem):
+        rho = np.asarray(spla.spsolve(system, b))
+        res = float(np.linalg.norm(system @ rho - b)) / max(float(np.linalg.norm(b)), 1e-300)
         return rho.reshape(grid.shape), {"solver": "direct", "residual": res}
-    # the HJB step's own solver on the transposed stencil (an M-matrix too)
-    system = StencilSystem.from_drift(UpwindStencil(grid), drift, kappa).transpose()
     rho, info = solve_linear(system, b, settings=LinearSolverSettings(rtol=rtol, maxiter=5000))
     if not info.converged:
         raise SolverFailure(
@@ -817,7 +822,10 @@ def density_adjoint(
     phi = supply.on_grid(grid)
     drift = _drift_on_grid(grid, dynamics, policy)
     t1 = time.perf_counter()
-    rho, info = _solve_transposed(grid, drift, kappa, phi, solver, rtol)
+    system = _transposed_system(grid, drift, kappa, solver)
+    del drift  # the system holds what the solve needs: the drift is not kept through it
+    rho, info = _solve_transposed(grid, system, phi, rtol)
+    del system
     t2 = time.perf_counter()
     # kappa sum(rho) - sum(phi) = sum(M^T rho - phi), and |sum r| <= sqrt(N) ||r||: the
     # identity holds to the solver's residual (it fails only if rows of A_u do not sum to 0)
