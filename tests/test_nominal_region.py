@@ -233,7 +233,8 @@ def test_the_step_moves_no_state_more_than_half_a_cell():
     assert np.all(step[:4] <= 0.025) and np.isnan(xn[0, 4])
     # x = 1: half a cell at its speed (0.0025) moves it 0.0256 > 0.025: halved once
     assert h[0] == 0.5 * 0.5 / (10.0 / 0.05)
-    assert h[1] == 0.5 / (10.0 * 0.25 / 0.05) or h[1] == 0.25 / (10.0 * 0.25 / 0.05)
+    # x = 0.5: 0.01 at its speed moves it 0.0263 (exactly 0.5 / 0.95 - 0.5): halved once
+    assert h[1] == 0.5 * 0.5 / (10.0 * 0.25 / 0.05)
     # slow states take the cap; the step never exceeds the time left
     assert h[2] == 0.2 and h[3] == 0.2
     xn, h = _region_step(closed, x[:, 2:4], closed(x[:, 2:4]), np.array([0.05, 0.0]), 0.2, dx)
