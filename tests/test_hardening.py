@@ -320,12 +320,15 @@ def _cli(*args: str) -> list[str]:
 LONG = ["--set", "grid.shape=[26,31]", "--set", "density.n_trajectories=200",
         "--set", "density.bandwidth=[1.5,6.0]", "--set", "synthesis.max_iter=20",
         "--set", "synthesis.checkpoint_every=2", "--set", "verify.samples=60", "--quiet"]
+# LONG with 100x the KDE trajectories: a run that is still going seconds after it took the
+# folder's lock (LONG alone now ends about 4 s after it starts, too soon for a signal)
+LONGER = [*LONG, "--set", "density.n_trajectories=20000"]
 
 
 @pytest.mark.slow
 def test_sigterm_checkpoints_and_exits_130(tmp_path):
     out = tmp_path / "o"
-    p = subprocess.Popen(_cli("run", "acc", "--out", str(out), *LONG),
+    p = subprocess.Popen(_cli("run", "acc", "--out", str(out), *LONGER),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     while not (out / "checkpoint.npz").exists() and time.time() < deadline:
@@ -337,7 +340,7 @@ def test_sigterm_checkpoints_and_exits_130(tmp_path):
     assert p.returncode == 130, err
     assert "Traceback" not in err and "checkpoint" in err and "--resume" in err
     assert not (out / "run.json").exists()  # nothing of an unfinished run looks finished
-    code = subprocess.run(_cli("run", "acc", "--out", str(out), *LONG, "--resume"),
+    code = subprocess.run(_cli("run", "acc", "--out", str(out), *LONGER, "--resume"),
                           capture_output=True, text=True, timeout=600).returncode
     assert code in (0, 1)
     app.read_manifest(out)
@@ -346,12 +349,13 @@ def test_sigterm_checkpoints_and_exits_130(tmp_path):
 @pytest.mark.slow
 def test_kill_9_leaves_no_lock_and_the_next_run_cleans_orphans(tmp_path):
     out = tmp_path / "o"
-    p = subprocess.Popen(_cli("run", "acc", "--out", str(out), *LONG),
+    p = subprocess.Popen(_cli("run", "acc", "--out", str(out), *LONGER),
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while not (out / ".densafe.lock").exists() and time.time() < deadline:
         time.sleep(0.2)
     time.sleep(3.0)
+    assert p.poll() is None, "the run ended before the kill: make it longer"
     p.kill()
     p.wait()
     (out / ".checkpoint.npz.k9k9.tmp").write_bytes(b"half")  # what a kill mid-write leaves
@@ -365,12 +369,13 @@ def test_kill_9_leaves_no_lock_and_the_next_run_cleans_orphans(tmp_path):
 @pytest.mark.slow
 def test_two_runs_at_once_one_is_refused_and_the_folder_is_one_run(tmp_path):
     out = tmp_path / "o"
-    a = subprocess.Popen(_cli("run", "acc", "--out", str(out), *LONG),
+    a = subprocess.Popen(_cli("run", "acc", "--out", str(out), *LONGER),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     while not (out / ".densafe.lock").exists() and time.time() < deadline:
         time.sleep(0.2)
     time.sleep(2.0)
+    assert a.poll() is None, "the first run ended before the second started: make it longer"
     b = subprocess.run(_cli("run", "acc", "--out", str(out), *SMALL, "--set",
                             "system.params.v_lead=15.0", "--quiet"),
                        capture_output=True, text=True, timeout=600)
