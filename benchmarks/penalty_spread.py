@@ -10,10 +10,10 @@ horizon (RK4 at the verification step), in the grid's box and at least two KDE b
 the danger nodes. There the constrained and the unconstrained problems agree, so the exact
 u* is u0. The table gives the far nodes and the share of them where ``|u* - clip(u0)|`` is
 below 1% of the input range on every input, with the median and worst deviation; then how
-many far nodes lie in the nominal region (:func:`densafe.engine.nominal_region`, the
-Dirichlet data ``V = 0, u* = u0`` that ``synthesis.nominal_region`` gives the primal, where
-the share is 100% by construction) and the share among the far nodes outside it, which
-the scheme alone decides.
+many far nodes lie in the nominal region (:func:`densafe.engine.nominal_loops` with the
+run's margin and ``nominal_region_saturated``: the Dirichlet data ``u* = clip(u0)`` that
+``synthesis.nominal_region`` gives the primal, where the share is 100% by construction) and
+the share among the far nodes outside it, which the scheme alone decides.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from scipy import ndimage
 
 from densafe import load_policy, solve_hjb
-from densafe.engine import nominal_region
+from densafe.engine import nominal_loops
 from densafe.scenario import load_scenario
 
 
@@ -89,8 +89,10 @@ def far_share(spec: str, run_dir: str, overrides: list[str]) -> dict[str, float]
     ref = np.clip(np.asarray(u0(pts), float).reshape(len(lo), -1), lo[:, None], hi[:, None])
     free = solve_hjb(grid, dynamics=prob.dynamics, cost=prob.cost, kappa=prob.kappa,
                      u_lo=prob.u_lo, u_hi=prob.u_hi)
-    region = nominal_region(prob, grid, danger, 2 * h)
-    inside = np.zeros(grid.size, bool) if region is None else region.ravel()
+    # the run's own region: the margin and kind Algorithm 1 used (KdeMethod.penalty_reach)
+    loops = nominal_loops(prob, grid, danger, h + np.asarray(grid.spacing, float),
+                          saturated=sc.synthesis.nominal_region_saturated)
+    inside = np.zeros(grid.size, bool) if loops is None else loops[0].ravel()
     out: dict[str, float] = {"nodes": grid.size, "far": int(far.sum()),
                              "min_V0": float(free.value.min()),
                              "far_known": int((far & inside).sum())}

@@ -31,8 +31,8 @@ from densafe.policy import GridPolicy
 from densafe.problem import SafeControlProblem
 from densafe.supply import as_generator
 
-__all__ = ["Engine", "SerialEngine", "nominal_region", "Primal", "Dual", "DensityMethod",
-           "DENSITY_METHODS",
+__all__ = ["Engine", "SerialEngine", "nominal_region", "nominal_loops", "Primal", "Dual",
+           "DensityMethod", "DENSITY_METHODS",
            "density_method", "trajectory_check", "check_sampling_before_start",
            "auto_sampling_interval", "max_node_speed", "input_candidates"]
 
@@ -126,6 +126,13 @@ class Engine:
         """The whole policy table on the root (None elsewhere), for simulations."""
         return policy
 
+    def running_cost(self, policy: Array) -> Array:
+        """The running cost ``C(x, u)`` of the primal's chain at the local nodes: the
+        cost of ``policy``, and at a Dirichlet node ``kappa V_known`` (the rate that its
+        row ``kappa V = kappa V_known`` charges), so that ``<phi_+, V> = <rho, C>`` holds
+        with the adjoint density of the same chain."""
+        return np.asarray(self.problem.cost(self.x, policy), dtype=float)
+
     def broadcast(self, obj: Any) -> Any:
         return obj
 
@@ -147,6 +154,7 @@ class SerialEngine(Engine):
         self.phi = problem.supply.on_grid(grid)
         self.known: NDArray[np.bool_] | None = None
         self.known_policy: Array | None = None
+        self.known_value: Array | None = None
 
     @property
     def x(self) -> Array:  # type: ignore[override]
@@ -155,9 +163,9 @@ class SerialEngine(Engine):
         cost evaluations between the solves."""
         return self.grid.points()
 
-    def set_known(self, region: NDArray[np.bool_]) -> None:
-        """Solve with ``region`` as a Dirichlet region where ``V = 0`` and ``u = u0``
-        (:func:`nominal_region`)."""
+    def set_known(self, region: NDArray[np.bool_], value: Array | None = None) -> None:
+        """Solve with ``region`` as a Dirichlet region where ``V = value`` (0 when None)
+        and ``u = clip(u0)`` (:func:`nominal_loops`)."""
         p = self.problem
         u0 = p.cost.reference  # type: ignore[attr-defined]
         m = p.u_lo.size
@@ -165,6 +173,14 @@ class SerialEngine(Engine):
         bshape = (m,) + (1,) * self.grid.ndim
         self.known = region
         self.known_policy = np.clip(u, p.u_lo.reshape(bshape), p.u_hi.reshape(bshape))
+        self.known_value = None if value is None or not np.any(value[region]) \
+            else np.where(region, value, 0.0)
+
+    def running_cost(self, policy: Array) -> Array:
+        c = super().running_cost(policy)
+        if self.known is not None and self.known_value is not None:
+            c[self.known] = self.problem.kappa * self.known_value[self.known]
+        return c
 
     def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Primal:
@@ -172,7 +188,8 @@ class SerialEngine(Engine):
         sol = solve_hjb(self.grid, dynamics=p.dynamics, cost=p.cost, kappa=p.kappa,
                         u_lo=p.u_lo, u_hi=p.u_hi, sigma=penalty, danger=penalty_set,
                         initial_value=value, initial_policy=policy, settings=self.hjb_settings,
-                        known=self.known, known_policy=self.known_policy)
+                        known=self.known, known_policy=self.known_policy,
+                        known_value=self.known_value)
         res = float(sol.residual_history[-1]) if sol.residual_history else None
         return Primal(sol.value, sol.policy, sol.iterations, bool(sol.converged),
                       bool(sol.linear_converged), res, sol.message)
@@ -279,10 +296,25 @@ _REGION_CHUNK = 1 << 16  # nodes simulated at once by nominal_region
 #: RK4 step still jumps more than half a cell there is not in the region.
 _REGION_MIN_STEP = 2.0 ** -30
 
+
+@numba.njit(inline="always")
+def _clip_cost(u, u_lo, u_hi, R):  # type: ignore[no-untyped-def]
+    """``(clip(u) - u)^T R (clip(u) - u)``: eq. (26)'s cost of following ``u`` clipped to
+    the box ``[u_lo, u_hi]``, for the compiled region test."""
+    m = u.shape[0]
+    q = 0.0
+    for a in range(m):
+        da = min(max(u[a], u_lo[a]), u_hi[a]) - u[a]
+        for b in range(m):
+            db = min(max(u[b], u_lo[b]), u_hi[b]) - u[b]
+            q += da * R[a, b] * db
+    return q
+
+
 @numba.njit(error_model="numpy", nogil=True)
 def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
                    periodic, blo, bhi, near, u_lo, u_hi, R, cost_tol, cap, horizon,
-                   min_step, out):
+                   min_step, with_cost, kappa, out, value):
     """:func:`nominal_region`'s test for the nodes ``start .. stop - 1``, one node at a
     time, with the system's compiled ``rhs``, ``nominal`` and ``distance``: RK4 of u0's
     clipped closed loop for ``horizon``, every state (the node's included) checked for a
@@ -290,7 +322,9 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
     box on bounded axes (periodic ones wrap), nearest node not in ``near``, ``distance >=
     0``; each step the numpy path's: ``min(cap, time left)``, at most half a cell at the
     state's own speed, halved while the step moves the state more than half a cell on
-    some axis (down to ``min_step``: then the node is out)."""
+    some axis (down to ``min_step``: then the node is out). ``value[node]`` gets the
+    loop's discounted cost ``int_0^T exp(-kappa t) C dt`` (RK4's own quadrature of the
+    stages' costs) when ``with_cost``, else 0."""
     n = lo.shape[0]
     m = u_lo.shape[0]
     x = np.empty(n)
@@ -308,6 +342,8 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
             rem //= shape[a]
         ok = True
         left = horizon
+        cost = 0.0
+        q2 = q3 = q4 = 0.0
         while True:
             # the state's test (the numpy path's `clean`)
             near_at = 0
@@ -330,13 +366,8 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
                 ok = False
                 break
             nominal(x, p, u)
-            q = 0.0
-            for a in range(m):
-                da = min(max(u[a], u_lo[a]), u_hi[a]) - u[a]
-                for b in range(m):
-                    db = min(max(u[b], u_lo[b]), u_hi[b]) - u[b]
-                    q += da * R[a, b] * db
-            if not q <= cost_tol:
+            q1 = _clip_cost(u, u_lo, u_hi, R)
+            if not q1 <= cost_tol:
                 ok = False
                 break
             if left <= 0.0:
@@ -356,6 +387,12 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
                     for a in range(n):
                         xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, h)
                     nominal(xs, p, u)
+                    if st == 1:
+                        q2 = _clip_cost(u, u_lo, u_hi, R)
+                    elif st == 2:
+                        q3 = _clip_cost(u, u_lo, u_hi, R)
+                    else:
+                        q4 = _clip_cost(u, u_lo, u_hi, R)
                     for j in range(m):
                         u[j] = min(max(u[j], u_lo[j]), u_hi[j])
                     if st == 1:
@@ -376,6 +413,12 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
             if not within:
                 ok = False
                 break
+            if with_cost:  # the loop's discounted cost over this step (RK4's weights)
+                t = horizon - left
+                e0 = math.exp(-kappa * t)
+                eh = math.exp(-kappa * (t + 0.5 * h))
+                e1 = math.exp(-kappa * (t + h))
+                cost += h6 * (q1 * e0 + 2.0 * (q2 + q3) * eh + q4 * e1)
             left = 0.0 if h == left else left - h
             for a in range(n):
                 v = xn[a]
@@ -387,6 +430,7 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
                     v = blo[a] + y
                 x[a] = v
         out[node] = ok
+        value[node] = cost if ok else 0.0
 
 
 _REGION_KERNEL = cached(_region_kernel)  # on disk, keyed by what rhs, nominal, distance are
@@ -417,7 +461,20 @@ def _compiled_region_ok(problem: SafeControlProblem, compiled: Any, grid: Grid) 
 def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bool_],
                    margin: Any, *, tail: float = 1e-3, cost_tol: float = 1e-12,
                    compiled: Any = None) -> NDArray[np.bool_] | None:
-    """The nodes from which the nominal controller is exactly optimal, at zero cost.
+    """The nodes from which the nominal controller is exactly optimal, at zero cost:
+    :func:`nominal_loops` without ``saturated`` (its mask only; see there)."""
+    out = nominal_loops(problem, grid, danger, margin, tail=tail, cost_tol=cost_tol,
+                        compiled=compiled)
+    return None if out is None else out[0]
+
+
+def nominal_loops(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bool_],
+                  margin: Any, *, tail: float = 1e-3, cost_tol: float = 1e-12,
+                  saturated: bool = False, compiled: Any = None,
+                  ) -> tuple[NDArray[np.bool_], Array] | None:
+    """The nodes from which the nominal controller's own loop stays far from the penalty,
+    and the loop's discounted cost from each: ``(region, value)``, ``value`` 0 off the
+    region (and everywhere without ``saturated``).
 
     The cost (26) is ``|u - u0|^2 >= 0`` and the penalty ``>= 0``, so wherever the closed
     loop of ``u0`` itself runs at zero running cost (``u0`` inside the input box, no state
@@ -435,7 +492,8 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     - keeps ``C(x, u0(x)) <= cost_tol`` (``u0`` unsaturated, no state cost);
     - stays in the grid's box (bounded axes);
     - keeps every state more than ``margin[k]`` (per axis, plus half a cell for the
-      nearest-node lookup) from every ``danger`` node, and out of ``problem.danger``.
+      path between two tested states) from every ``danger`` node, and out of
+      ``problem.danger``.
 
     Beyond ``T`` the value there is at most ``tail`` times the largest value, which is
     what the Dirichlet value 0 neglects.
@@ -461,6 +519,17 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
     kernel per node (the nodes shared out among threads); otherwise in numpy, in chunks of
     nodes. The two evaluate the system's model with different arithmetic, so a node whose
     loop grazes a limit of the test to rounding can fall either way.
+
+    **With** ``saturated`` (and a cost without state cost), the test of the running cost
+    is dropped: a loop of ``clip(u0)`` may saturate, and ``value`` is its discounted cost
+    ``int_0^T exp(-kappa t) |clip(u0) - u0|^2_R dt`` (RK4's quadrature of the stages'
+    costs, the tail beyond ``T`` neglected: at most ``tail`` times the largest cost rate
+    over ``kappa``). That is the exact cost of the policy ``clip(u0)`` from the node, an
+    upper bound on the optimal value there, and the optimum itself wherever no deviation
+    from ``clip(u0)`` lowers the saturation still to come. It is what the issue's premise
+    "far from X_d, u* = u0" takes as the answer; the upwind chain, left to itself, gets
+    neither (its diffused ``V`` is above this value at the Segway's saturated far nodes,
+    BENCHMARKS.md). Given as Dirichlet data ``V = value``, ``u* = clip(u0)``.
 
     Returns None when the problem has no nominal controller to follow (its cost is not a
     :class:`~densafe.problem.QuadraticCost` with a ``reference``) or its callables are
@@ -511,13 +580,16 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
         return None
     T = math.log(1.0 / tail) / problem.kappa
     cap = min(1.0 / lip if lip > 0 else T, T / 50)
+    with_cost = bool(saturated and cost.state_cost is None)
+    tol = math.inf if with_cost else cost_tol
+    kappa = float(problem.kappa)
     if compiled is not None and _compiled_region_ok(problem, compiled, grid):
-        return _region_compiled(problem, grid, compiled, near, cost_tol, cap, T)
+        return _region_compiled(problem, grid, compiled, near, tol, cap, T, with_cost)
     glo, ghi = grid.lo[:, None], grid.hi[:, None]
     bounded = ~np.asarray(grid.periodic, bool)
 
     def clean(xs: Array, uc: Array) -> NDArray[np.bool_]:
-        ok = np.asarray(cost(xs, uc), dtype=float) <= cost_tol
+        ok = np.asarray(cost(xs, uc), dtype=float) <= tol
         ok &= np.all(np.isfinite(xs), axis=0)
         if bounded.any():
             ok &= np.all((xs[bounded] >= glo[bounded]) & (xs[bounded] <= ghi[bounded]), axis=0)
@@ -525,61 +597,84 @@ def nominal_region(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.b
         ok &= ~np.asarray(problem.danger(xs), dtype=bool)
         return np.asarray(ok)
 
+    def rate(xs: Array) -> Array:  # the running cost of clip(u0) at states xs
+        return np.asarray(cost(xs, nominal(xs)), dtype=float)
+
     region = np.zeros(grid.size, bool)
+    value = np.zeros(grid.size)
     for start, stop in chunks:  # the nodes in chunks: memory independent of the grid
         x = nodes(start, stop)
         alive = np.arange(start, stop)
         left = np.full(stop - start, T)  # the horizon still to run, per state
+        acc = np.zeros(stop - start)  # the discounted cost so far, per state
         while True:
             uc = nominal(x)  # u0 at the states: the cost test, then RK4's first stage
             keep = clean(x, uc)
             done = keep & (left <= 0.0)
             region[alive[done]] = True
+            value[alive[done]] = acc[done]
             keep &= ~done
-            alive, x, uc, left = alive[keep], x[:, keep], uc[:, keep], left[keep]
+            alive, x, uc, left, acc = (alive[keep], x[:, keep], uc[:, keep], left[keep],
+                                       acc[keep])
             if alive.size == 0:
                 break
             k1 = np.asarray(dyn(x, uc), dtype=float)
-            xn, h = _region_step(closed, x, k1, left, cap, grid.spacing)
+            xn, h, q = _region_step(closed, x, k1, left, cap, grid.spacing,
+                                    rate if with_cost else None, kappa)
+            if with_cost:
+                acc += np.exp(-kappa * (T - left)) * q
             left = np.where(h == left, 0.0, left - h)
             x = grid.wrap(xn) if grid.any_periodic else xn
-    return region.reshape(grid.shape)
+    return region.reshape(grid.shape), value.reshape(grid.shape)
 
 
 def _region_step(closed: Any, x: Array, k1: Array, left: Array, cap: float,
-                 spacing: Array) -> tuple[Array, Array]:
-    """One step of :func:`nominal_region`'s loops (numpy; the kernel's own arithmetic).
+                 spacing: Array, rate: Any = None, kappa: float = 0.0,
+                 ) -> tuple[Array, Array, Array | None]:
+    """One step of :func:`nominal_loops`' loops (numpy; the kernel's own arithmetic).
 
     Each state ``x[:, i]`` (first stage ``k1[:, i]`` of ``closed``) steps by
     ``h = min(left, cap)``, shortened to half a cell at its own speed (``max_k |k1_k| /
     dx_k``), and halved while the RK4 step moves it more than half a cell on some axis;
     one that does so still at ``h < 2^-30 cap`` (or whose step is not finite) gets NaN,
-    which the region's test rejects. Returns the new states (not wrapped) and ``h``."""
+    which the region's test rejects. Returns the new states (not wrapped), ``h``, and with
+    ``rate`` (the running cost at states) the step's cost discounted to its start, RK4's
+    weights on the four stages of the step taken (else None)."""
     cells = np.asarray(spacing, dtype=float)[:, None]
     half = 0.5 * cells
 
-    def rk4(xs: Array, h: Array, f1: Array) -> Array:  # RK4 with a step per state
+    def rk4(xs: Array, h: Array, f1: Array) -> tuple[Array, list[Array]]:  # a step per state
         hh = 0.5 * h
-        k2 = closed(xs + hh * f1)
-        k3 = closed(xs + hh * k2)
-        k4 = closed(xs + h * k3)
+        s2 = xs + hh * f1
+        k2 = closed(s2)
+        s3 = xs + hh * k2
+        k3 = closed(s3)
+        s4 = xs + h * k3
+        k4 = closed(s4)
         out: Array = xs + (h / 6.0) * (f1 + 2.0 * (k2 + k3) + k4)
-        return out
+        return out, [s2, s3, s4]
 
     speed = np.max(np.abs(k1) / cells, axis=0)  # cells per unit time
     h = np.minimum(left, cap)
     fast = speed * h > 0.5
     h[fast] = 0.5 / speed[fast]
-    xn = rk4(x, h[None, :], k1)
+    xn, stages = rk4(x, h[None, :], k1)
     idx = np.flatnonzero(~np.all(np.abs(xn - x) <= half, axis=0))  # NaN counts as a jump
     while idx.size:  # a later stage ran faster: halve the step there
         short = h[idx] < _REGION_MIN_STEP * cap
         xn[:, idx[short]] = np.nan  # no step keeps it within half a cell: out
         idx = idx[~short]
         h[idx] *= 0.5
-        xn[:, idx] = rk4(x[:, idx], h[None, idx], k1[:, idx])
+        xn[:, idx], redo = rk4(x[:, idx], h[None, idx], k1[:, idx])
+        for st, new in zip(stages, redo, strict=True):
+            st[:, idx] = new
         idx = idx[~np.all(np.abs(xn[:, idx] - x[:, idx]) <= half, axis=0)]
-    return xn, h
+    if rate is None:
+        return xn, h, None
+    q2, q3, q4 = (rate(st) for st in stages)
+    q = (h / 6.0) * (rate(x) + 2.0 * (q2 + q3) * np.exp(-0.5 * kappa * h)
+                     + q4 * np.exp(-kappa * h))
+    return xn, h, q
 
 
 #: Nodes per task of the compiled region test (the tasks are shared out among threads).
@@ -588,7 +683,8 @@ _REGION_TASK = 1 << 12
 
 def _region_compiled(problem: SafeControlProblem, grid: Grid, compiled: Any,
                      near: NDArray[np.bool_], cost_tol: float, cap: float,
-                     horizon: float) -> NDArray[np.bool_]:
+                     horizon: float, with_cost: bool,
+                     ) -> tuple[NDArray[np.bool_], Array]:
     from densafe.problem import QuadraticCost
     from densafe.tasks import run_tasks, thread_count
 
@@ -596,6 +692,7 @@ def _region_compiled(problem: SafeControlProblem, grid: Grid, compiled: Any,
     assert isinstance(cost, QuadraticCost)
     lo, dx, shape, strides, periodic = grid.kernel_constants()
     out = np.zeros(grid.size, dtype=np.bool_)
+    value = np.zeros(grid.size)
     near_flat = np.ascontiguousarray(near.ravel())
     blo, bhi = np.asarray(grid.lo, dtype=float), np.asarray(grid.hi, dtype=float)
     p = np.ascontiguousarray(compiled.p, dtype=float)
@@ -608,10 +705,11 @@ def _region_compiled(problem: SafeControlProblem, grid: Grid, compiled: Any,
         _REGION_KERNEL(compiled.rhs, compiled.nominal, compiled.distance, p,
                        t * _REGION_TASK, min((t + 1) * _REGION_TASK, grid.size), lo, dx,
                        shape, strides, periodic, blo, bhi, near_flat, *args, float(cost_tol),
-                       float(cap), float(horizon), _REGION_MIN_STEP * float(cap), out)
+                       float(cap), float(horizon), _REGION_MIN_STEP * float(cap),
+                       bool(with_cost), float(problem.kappa), out, value)
 
     run_tasks(task, ntask, thread_count(None))
-    return out.reshape(grid.shape)
+    return out.reshape(grid.shape), value.reshape(grid.shape)
 
 
 # ------------------------------------------------------------------ trajectory check
@@ -752,8 +850,12 @@ class KdeMethod(DensityMethod):
             o.setdefault("danger_distance", dist)
 
     def penalty_reach(self, grid: Grid) -> Array | None:
+        """The kernel's half-width ``h`` (the support of ``K_h * sigma`` around the danger
+        nodes, and of the KDE's danger mass) plus one cell (the upwind stencil's reach):
+        beyond it no row of the primal sees the penalty."""
         h = self.options.get("bandwidth")
-        return None if h is None else 2.0 * np.asarray(h, dtype=float)
+        return None if h is None else np.asarray(h, dtype=float) + np.asarray(
+            grid.spacing, dtype=float)
 
     def penalty(self, engine: Engine, sigma: Array) -> tuple[Array, NDArray[np.bool_] | None]:
         h = self.options.get("bandwidth")

@@ -77,7 +77,7 @@ class SemiLagrangianEngine(SerialEngine):
         #: exact dual of any earlier iterate can be rebuilt (the returned iterate)
         self.actions: dict[bytes, Array] = {}
 
-    def set_known(self, region: NDArray[np.bool_]) -> None:
+    def set_known(self, region: NDArray[np.bool_], value: Array | None = None) -> None:
         """Ignored: the chain follows u0's loop at zero cost without Dirichlet data."""
 
     @staticmethod

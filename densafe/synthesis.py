@@ -71,7 +71,7 @@ from densafe.engine import (
     check_sampling_before_start,
     density_method,
     input_candidates,
-    nominal_region,
+    nominal_loops,
     trajectory_check,
 )
 from densafe.errors import InvalidArgumentType, InvalidInput, ResultError
@@ -158,12 +158,20 @@ class SynthesisSettings:
     optimality_solves : int
         HJB solves of the Lagrangian lower bound (:func:`optimality_report`); 0 skips it.
     nominal_region : bool
-        Give the primal the nodes where ``u0`` is exactly optimal as a Dirichlet region
-        (``V = 0``, ``u* = u0``; :func:`densafe.engine.nominal_region`): the nodes from
-        which ``u0``'s own closed loop runs at zero cost and stays two kernel half-widths
-        (KDE; 3 cells otherwise) from the danger nodes. Without it the upwind scheme's
-        diffusion bends ``u*`` away from ``u0`` there. Serial engine only (the PETSc
-        backend runs without it).
+        Give the primal the nodes where ``u0``'s own closed loop never meets the penalty
+        as a Dirichlet region (``V`` = the loop's cost, ``u* = clip(u0)``;
+        :func:`densafe.engine.nominal_loops`): the nodes from which that loop stays in the
+        box and more than the kernel's half-width plus one cell (KDE; 3 cells otherwise),
+        plus half a cell, from the danger nodes. Where the loop runs at zero cost this is
+        the exact solution (``V = 0``). Without it the upwind scheme's diffusion bends
+        ``u*`` away from ``u0`` there. Serial engine only (the PETSc backend runs without
+        it).
+    nominal_region_saturated : bool
+        With ``nominal_region``: the region also takes the nodes whose ``u0`` loop
+        saturates the input box somewhere (still in the box and two half-widths from the
+        danger nodes), with the loop's own discounted cost as their Dirichlet value
+        (``V = int exp(-kappa t) |clip(u0) - u0|^2_R dt``, ``u* = clip(u0)``;
+        :func:`densafe.engine.nominal_loops`). Costs without a state cost only.
     primal : {"upwind", "semi-lagrangian"}
         The penalized HJB solve: the upwind scheme (:func:`densafe.solve_hjb`, the
         default) or the semi-Lagrangian chain (:func:`densafe.hjb.semilagrangian.
@@ -192,6 +200,7 @@ class SynthesisSettings:
     patience: int = 8
     optimality_solves: int = 8
     nominal_region: bool = True
+    nominal_region_saturated: bool = True
     primal: str = "upwind"
     primal_cfl: float = DEFAULT_SL_CFL
 
@@ -215,7 +224,7 @@ class SynthesisSettings:
             positive("eps", self.eps)
         positive("alpha", self.alpha)
         positive("refine_tol", self.refine_tol)
-        for name in ("refine", "nominal_region"):
+        for name in ("refine", "nominal_region", "nominal_region_saturated"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidInput(f"`{name}` must be true or false, got "
                                    f"{getattr(self, name)!r}")
@@ -307,7 +316,7 @@ class SynthesisResult:
         multilinear table; the runtime mode is what verification and :func:`load_policy`
         use.
     nominal_region_nodes : int or None
-        The nodes the primal took as Dirichlet data ``V = 0, u* = u0`` (``nominal_region``;
+        The nodes the primal took as Dirichlet data ``u* = clip(u0)`` (``nominal_region``;
         None when off, or not applied: the PETSc backend runs without the region whatever
         the setting); ``result.json``'s ``"nominal_region_nodes"``.
     """
@@ -788,7 +797,7 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
     problem, vol = engine.problem, engine.grid.cell_volume
     dens = engine.adjoint(policy, {})
     rho = dens.density
-    c_u = np.asarray(problem.cost(engine.x, policy), dtype=float)
+    c_u = engine.running_cost(policy)
     cost = engine.sum(float(np.sum(rho * c_u))) * vol
     m_star = engine.sum(float(np.sum(rho[engine.danger]))) * vol
     ones = np.ones(engine.danger.shape)
@@ -1032,6 +1041,8 @@ def _described(st: SynthesisSettings, method: DensityMethod) -> dict[str, Any]:
     free: tuple[str, ...] = ("max_iter", "checkpoint_every", "seed", "optimality_solves")
     if st.primal == "upwind":  # a checkpoint written before the keys existed still matches
         free += ("primal", "primal_cfl")
+    if not st.nominal_region_saturated:  # the region of a checkpoint from before the key
+        free += ("nominal_region_saturated",)
     dens = {k: v for k, v in method.fingerprint_options().items()
             if k not in method.estimator_keys}
     est = {"seed": st.seed} | {k: method.options.get(k) for k in method.estimator_keys}
@@ -1067,7 +1078,7 @@ def _iteration(run: _Run, state: LoopState, t_start: float) -> None:
     scale = state.next_scale() if phase == "refine" else None
     sigma_used = state.next_sigma()
     state.seen.append(_digest(sigma_used))
-    _nominal_region(run)
+    _nominal_region(run, state)
     pen, pen_set = method.penalty(eng, sigma_used)  # step 3: the primal
     sol = eng.solve(pen, pen_set, state.value, state.policy)
     t1 = time.perf_counter()
@@ -1079,7 +1090,7 @@ def _iteration(run: _Run, state: LoopState, t_start: float) -> None:
     excess = max(0.0, eng.max(float(np.max(viol, initial=-np.inf))))
     d_mass = eng.sum(float(np.sum(rho[eng.danger]))) * run.vol
     fraction = d_mass / run.total_mass
-    c_u = np.asarray(run.problem.cost(eng.x, sol.policy), dtype=float)
+    c_u = eng.running_cost(sol.policy)
     density_ok = fraction <= st.tol and (st.eps is None or excess <= st.eps)
     n_bad = dual.n_danger if method.own_trajectories else None
     traj = None
@@ -1130,9 +1141,14 @@ def _iteration(run: _Run, state: LoopState, t_start: float) -> None:
     state.history.append(record)
 
 
-def _nominal_region(run: _Run) -> None:
+def _nominal_region(run: _Run, state: LoopState) -> None:
     """Give the serial engine its Dirichlet region once the penalty's reach is known
-    (KDE: two bandwidths, fixed by the first estimate when not given)."""
+    (KDE: the bandwidth, fixed by the first estimate when not given).
+
+    A node whose ``u0`` loop saturates (``nominal_region_saturated``) joins only where the
+    loop's cost is at most the grid's own optimum without a penalty there, ``V_u0 <=
+    V_free`` (the value of iteration 1 when it ran at ``sigma = 0``, else one solve): where
+    the scheme finds something cheaper than following ``u0``, it decides the node itself."""
     eng = run.engine
     if run.known_nodes is not None or not run.st.nominal_region \
             or not isinstance(eng, SerialEngine):
@@ -1140,11 +1156,22 @@ def _nominal_region(run: _Run) -> None:
     reach = run.method.penalty_reach(run.grid)
     if reach is None:
         return
-    region = nominal_region(run.problem, run.grid, eng.danger, reach,
-                            compiled=run.method.options.get("compiled"))
-    run.known_nodes = 0 if region is None else int(region.sum())
-    if region is not None and region.any():
-        eng.set_known(region)
+    loops = nominal_loops(run.problem, run.grid, eng.danger, reach,
+                          saturated=run.st.nominal_region_saturated,
+                          compiled=run.method.options.get("compiled"))
+    if loops is not None and loops[0].any() and np.any(loops[1] > 0):
+        region, value = loops
+        first = state.history[0] if state.history else None
+        if state.k == 1 and state.value is not None and first is not None \
+                and first.get("sigma_max") == 0:
+            free = state.value
+        else:
+            free = eng.solve(np.zeros(run.grid.shape), eng.danger, None, None).value
+        region = region & ((value <= 0) | (value <= free))
+        loops = region, np.where(region, value, 0.0)
+    run.known_nodes = 0 if loops is None else int(loops[0].sum())
+    if loops is not None and loops[0].any():
+        eng.set_known(*loops)
 
 
 def _cheaper(a: Iterate, b: Iterate) -> bool:

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.integrate import trapezoid
 
 from densafe import ControlAffine, Grid, QuadraticCost, SafeControlProblem, TruncatedGaussian
-from densafe.engine import SerialEngine, nominal_region
+from densafe.engine import SerialEngine, nominal_loops, nominal_region
 from densafe.errors import InvalidInput
 from densafe.hjb import solve_hjb
 from densafe.synthesis import synthesize
@@ -115,12 +116,13 @@ def test_bad_known_arguments_are_refused(kw, match):
 GOAL = np.array([2.0, 0.0])
 
 
-def _robot():
-    """A 2-D robot x' = u, u0 straight towards a goal behind a disc."""
+def _robot(gain=0.8):
+    """A 2-D robot x' = u, u0 straight towards a goal behind a disc (``gain`` > 1: u0
+    leaves the input box far from the goal)."""
     goal = GOAL
 
     def u0(z):
-        return np.clip(goal.reshape((2,) + (1,) * (z.ndim - 1)) - z, -1.0, 1.0) * 0.8
+        return np.clip(goal.reshape((2,) + (1,) * (z.ndim - 1)) - z, -1.0, 1.0) * gain
 
     prob = SafeControlProblem(
         dynamics=ControlAffine(lambda z: np.zeros_like(z),
@@ -133,8 +135,11 @@ def _robot():
     return prob, Grid([-2.0, -1.5], [3.0, 1.5], (51, 31)), u0
 
 
-def test_synthesis_pins_u0_on_the_region_and_stays_safe():
-    prob, grid, u0 = _robot()
+@pytest.mark.parametrize("gain", [0.8, 2.0])
+def test_synthesis_pins_u0_on_the_region_and_stays_safe(gain):
+    """gain 0.8: u0 never saturates, the region's value is 0; gain 2.0: u0 saturates far
+    from the goal, and the region's value is the loop's own cost, positive there."""
+    prob, grid, u0 = _robot(gain)
     goal = GOAL
     res = synthesize(prob, grid, progress=False, max_iter=40,
                      density_options=dict(n_trajectories=400, bandwidth_cells=1.5, t_s="auto"))
@@ -142,11 +147,17 @@ def test_synthesis_pins_u0_on_the_region_and_stays_safe():
     n_known = res.nominal_region_nodes
     assert n_known > 0
     eng = SerialEngine(prob, grid)
-    h = 1.5 * np.asarray(grid.spacing)
-    region = nominal_region(prob, grid, eng.danger, 2 * h)
+    h = 1.5 * np.asarray(grid.spacing)  # the kernel's half-width, plus the stencil's cell
+    region, value = nominal_loops(prob, grid, eng.danger, h + np.asarray(grid.spacing),
+                                  saturated=True)
     assert int(region.sum()) == n_known
-    assert np.all(res.value[region] == 0.0)
-    np.testing.assert_allclose(res.policy[:, region], u0(grid.points())[:, region])
+    np.testing.assert_array_equal(res.value[region], value[region])
+    assert (value.max() > 0.01) == (gain > 1.0)
+    if gain > 1.0:  # the zero-cost region alone is smaller
+        assert nominal_region(prob, grid, eng.danger, h + np.asarray(grid.spacing)
+                              ).sum() < n_known
+    np.testing.assert_allclose(res.policy[:, region],
+                               np.clip(u0(grid.points()), -1.0, 1.0)[:, region])
     off = synthesize(prob, grid, progress=False, max_iter=40, nominal_region=False,
                      density_options=dict(n_trajectories=400, bandwidth_cells=1.5,
                                           t_s="auto"))
@@ -169,8 +180,11 @@ def test_synthesis_pins_u0_on_the_region_and_stays_safe():
     assert np.all(np.linalg.norm(z - goal[:, None], axis=0) < 0.1)
 
 
-def test_the_adjoint_stays_the_exact_dual_of_the_primal_with_the_region():
-    prob, grid, _ = _robot()
+@pytest.mark.parametrize("gain", [0.8, 2.0])
+def test_the_adjoint_stays_the_exact_dual_of_the_primal_with_the_region(gain):
+    """With a saturating u0 the region's rows charge ``kappa V_known``: the adjoint's
+    dual cost must count them (``Engine.running_cost``) for the identity to hold."""
+    prob, grid, _ = _robot(gain)
     res = synthesize(prob, grid, progress=False, max_iter=40, density="adjoint")
     assert res.converged and res.nominal_region_nodes > 0
     for h in res.history:
@@ -208,6 +222,13 @@ def test_the_compiled_region_is_the_numpy_region_node_for_node(name):
     slow = nominal_region(prob, grid, danger, margin)
     assert slow is not None and fast is not None
     np.testing.assert_array_equal(fast, slow)
+    # and with the saturated loops: the same nodes, the same cost to the arithmetic's
+    # rounding (the two evaluate the model and the quadrature's discount differently)
+    fr, fv = nominal_loops(prob, grid, danger, margin, saturated=True, compiled=rr.compiled)
+    sr, sv = nominal_loops(prob, grid, danger, margin, saturated=True)
+    np.testing.assert_array_equal(fr, sr)
+    np.testing.assert_allclose(fv, sv, rtol=1e-9, atol=1e-12)
+    assert sr.sum() >= slow.sum() and (sv > 0).any() == (name == "segway")
     if name == "segway":
         assert 0 < slow.sum() < slow.size
         wide = load_scenario("segway", ["grid.shape=[25, 8, 10, 8]",
@@ -228,7 +249,7 @@ def test_the_step_moves_no_state_more_than_half_a_cell():
     x = np.array([[1.0, 0.5, 0.01, 0.0, np.inf]])
     left = np.array([1.0, 1.0, 1.0, 1.0, 1.0])
     with np.errstate(invalid="ignore"):
-        xn, h = _region_step(closed, x, closed(x), left, 0.2, dx)
+        xn, h, _ = _region_step(closed, x, closed(x), left, 0.2, dx)
     step = np.abs(xn - x)[0]
     assert np.all(step[:4] <= 0.025) and np.isnan(xn[0, 4])
     # x = 1: half a cell at its speed (0.0025) moves it 0.0256 > 0.025: halved once
@@ -237,7 +258,7 @@ def test_the_step_moves_no_state_more_than_half_a_cell():
     assert h[1] == 0.5 * 0.5 / (10.0 * 0.25 / 0.05)
     # slow states take the cap; the step never exceeds the time left
     assert h[2] == 0.2 and h[3] == 0.2
-    xn, h = _region_step(closed, x[:, 2:4], closed(x[:, 2:4]), np.array([0.05, 0.0]), 0.2, dx)
+    xn, h, _ = _region_step(closed, x[:, 2:4], closed(x[:, 2:4]), np.array([0.05, 0.0]), 0.2, dx)
     assert h[0] == 0.05 and h[1] == 0.0
 
 
@@ -259,3 +280,78 @@ def test_the_region_steps_are_fewer_than_the_global_step_and_keep_the_region():
     # 0.025 s, 277 steps over T = ln(1000) (279 calls); the cap here is 1 / L = 1 s
     # (L = 1 cell/s per cell) where u0 is unsaturated, min(1, T / 50) = 0.138 s: 74 calls
     assert len(calls) < 277 / 3
+
+
+def test_saturated_loops_carry_their_own_cost_in_closed_form():
+    """x' = u, u0 = -x, |u| <= 1, kappa = 1: from |x0| = 1 + a the loop runs at u = -sign x
+    for a time a, at the cost rate (a - t)^2, so V = int_0^a e^-t (a - t)^2 dt
+    = a^2 - 2 a + 2 - 2 e^-a; 0 where u0 never saturates (|x0| <= 1)."""
+    prob = _problem(lambda x: x[0] >= 1.6 - 1e-12)
+    danger = prob.danger_mask(GRID)
+    region, value = nominal_loops(prob, GRID, danger, [0.2], saturated=True)
+    # only the danger's reach removes nodes now (0.2 m + half a cell, 5 cells: 1.35)
+    np.testing.assert_array_equal(region, X < 1.35 - 1e-9)
+    a = np.maximum(np.abs(X) - 1.0, 0.0)
+    exact = a ** 2 - 2.0 * a + 2.0 - 2.0 * np.exp(-a)
+    np.testing.assert_allclose(value[region], exact[region], rtol=1e-3, atol=1e-6)
+    assert np.all(value[~region] == 0.0) and value[0] > 0.26  # a = 1: 1 - 2 / e
+    # without `saturated` the value is 0 and the region the unsaturated nodes
+    zr, zv = nominal_loops(prob, GRID, danger, [0.2])
+    np.testing.assert_array_equal(zr, np.abs(X) <= 1.0 + 1e-9)
+    assert not zv.any()
+    # a state cost keeps the zero-cost test (u0 is not the free optimum there)
+    sc = _problem(lambda x: x[0] >= 1.6 - 1e-12, state_cost=lambda x: x[0] ** 2)
+    r2, v2 = nominal_loops(sc, GRID, sc.danger_mask(GRID), [0.2], saturated=True)
+    np.testing.assert_array_equal(r2, np.abs(X) < 1e-9)
+    assert not v2.any()
+
+
+def test_the_loop_cost_matches_a_fine_quadrature_of_the_exact_loop():
+    """x' = -x whatever the input; u0 = -2x, clipped to [-1, 1] beyond |x| = 0.5, so the
+    loop x0 e^-t saturates until 2|x| = 1 at the cost rate (2|x| - 1)^2, discounted at
+    kappa = 0.5; compared with a trapezoid rule on 2 x 10^5 points of the exact loop."""
+    prob = SafeControlProblem(
+        dynamics=ControlAffine.linear([[-1.0]], [[0.0]]),
+        cost=QuadraticCost(R=[[1.0]], reference=lambda x: -2.0 * x[:1]),
+        kappa=0.5, u_lo=[-1.0], u_hi=[1.0], danger=lambda x: x[0] >= 3.0,
+        supply=TruncatedGaussian([-0.5], [0.01], [-0.8], [-0.2]))
+    grid = Grid([-2.0], [2.0], (81,))
+    region, value = nominal_loops(prob, grid, prob.danger_mask(grid), [0.1], saturated=True)
+    x0 = grid.points()[0]
+    assert region.all()
+    # exact: x(t) = x0 e^-t, rate (2|x| - 1)^2 while 2|x| > 1, discounted at 0.5
+    t = np.linspace(0.0, np.log(1000.0) / 0.5, 200001)
+    xs = np.abs(x0)[:, None] * np.exp(-t)[None, :]
+    rate = np.maximum(2.0 * xs - 1.0, 0.0) ** 2 * np.exp(-0.5 * t)[None, :]
+    exact = trapezoid(rate, t, axis=1)
+    np.testing.assert_allclose(value, exact, rtol=2e-3, atol=1e-7)
+
+
+def test_dirichlet_values_equal_the_problem_built_with_their_cost_there():
+    """``known_value``: the rows of the region read ``kappa V = kappa V_known``, the same
+    as zero dynamics and a running cost ``kappa V_known`` there (plain callables)."""
+    grid = Grid([-2.0, -1.0], [2.0, 1.0], (41, 21))
+    x = grid.points()
+    danger = (np.abs(x[0] - 1.0) < 0.3) & (np.abs(x[1]) < 0.3)
+    dyn = ControlAffine(lambda z: np.stack([z[1], -z[0] - z[1]]),
+                        lambda z: np.broadcast_to(np.array([[0.0], [1.0]]).reshape(
+                            (2, 1) + (1,) * (z.ndim - 1)), (2, 1) + z.shape[1:]))
+    cost = QuadraticCost(R=[[1.0]], reference=lambda z: -0.5 * z[1:2])
+    known = (x[0] < -1.0) & (np.abs(x[1]) < 0.5)
+    u0 = np.clip(-0.5 * x[1:2], -2.0, 2.0)
+    vk = np.where(known, 0.3 + 0.1 * x[0] ** 2, 0.0)
+    sol = solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
+                    sigma=50.0, danger=danger, known=known, known_policy=u0, known_value=vk)
+    assert sol.converged
+    np.testing.assert_allclose(sol.value[known], vk[known], rtol=1e-9)
+    off = ~known
+    ref = solve_hjb(grid, dynamics=lambda z, u: np.where(off, dyn(z, u), 0.0),
+                    cost=lambda z, u: np.where(off, cost(z, u), 0.5 * vk), kappa=0.5,
+                    u_lo=[-2.0], u_hi=[2.0], sigma=50.0, danger=danger & off)
+    assert ref.converged
+    np.testing.assert_allclose(sol.value, ref.value, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(sol.policy[:, off], ref.policy[:, off], atol=1e-5)
+    for bad in (np.full(grid.shape, np.nan), -vk - 1.0, np.zeros((41, 20))):
+        with pytest.raises(InvalidInput, match="known_value"):
+            solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
+                      known=known, known_policy=u0, known_value=bad)

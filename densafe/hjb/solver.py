@@ -354,12 +354,13 @@ def _slabs(grid: Grid, pointwise: bool) -> list[slice]:
 
 def _closed_loop(
     grid: Grid, dynamics: Dynamics, cost: Cost, u: Array, pen: Array, rhs: Array,
-    known: NDArray[np.bool_] | None = None,
+    known: tuple[NDArray[np.bool_], Array] | None = None,
 ) -> Array:
     """Drift ``F(x, u)`` (returned, ``(n, *grid.shape)``) and ``C(x, u) + sigma 1_Xd``
     (written into ``rhs``). Typed callables run slab by slab, so their temporaries and the
-    node coordinates never take more than a slab's memory. At ``known`` nodes the drift
-    and the right-hand side are 0: their rows read ``kappa V = 0``."""
+    node coordinates never take more than a slab's memory. At the ``known`` nodes
+    (``(mask, kappa * V there)``) the drift is 0 and the right-hand side ``kappa V``:
+    their rows read ``kappa V = kappa V_known``."""
     f = np.empty((grid.ndim,) + grid.shape)
     for sl in _slabs(grid, _pointwise(dynamics, cost)):
         fs, cs = _eval_fields(grid.points(sl), dynamics, cost,
@@ -367,17 +368,20 @@ def _closed_loop(
         f[:, sl] = fs
         np.add(cs, pen[sl], out=rhs[sl])
     if known is not None:
-        f[:, known] = 0.0
-        rhs[known] = 0.0
+        f[:, known[0]] = 0.0
+        rhs[known[0]] = known[1]
     return f
 
 
 def _check_known(grid: Grid, known: ArrayLike | None, known_policy: ArrayLike | None,
-                 lo: Array, hi: Array) -> tuple[NDArray[np.bool_], Array] | None:
-    """``(mask, policy)`` of :func:`solve_hjb`'s known region, checked (None without one)."""
+                 lo: Array, hi: Array, known_value: ArrayLike | None = None,
+                 ) -> tuple[NDArray[np.bool_], Array, Array] | None:
+    """``(mask, policy, value)`` of :func:`solve_hjb`'s known region at its nodes, checked
+    (None without one)."""
     if known is None:
-        if known_policy is not None:
-            raise InvalidInput("`known_policy` needs `known`, the mask of its nodes")
+        for name, arg in (("known_policy", known_policy), ("known_value", known_value)):
+            if arg is not None:
+                raise InvalidInput(f"`{name}` needs `known`, the mask of its nodes")
         return None
     mask = np.asarray(known)
     if mask.shape != grid.shape or mask.dtype != bool:
@@ -392,7 +396,16 @@ def _check_known(grid: Grid, known: ArrayLike | None, known_policy: ArrayLike | 
     if np.any(vals < lo[:, None]) or np.any(vals > hi[:, None]):
         raise InvalidInput("`known_policy` must lie in the input box [u_lo, u_hi] at the "
                            "`known` nodes")
-    return mask, np.ascontiguousarray(vals)
+    if known_value is None:
+        value = np.zeros(int(mask.sum()))
+    else:
+        kv = np.asarray(known_value, dtype=float)
+        if kv.shape != grid.shape:
+            raise InvalidInput(f"`known_value` must have shape {grid.shape}, got {kv.shape}")
+        value = np.ascontiguousarray(kv[mask])
+        if not np.all(np.isfinite(value)) or np.any(value < 0):
+            raise InvalidInput("`known_value` must be finite and >= 0 at the `known` nodes")
+    return mask, np.ascontiguousarray(vals), value
 
 
 def _typed_model(grid: Grid, dynamics: ControlAffine, cost: QuadraticCost, lo: Array,
@@ -674,6 +687,7 @@ def solve_hjb(
     callback: Callable[[int, Array, Array], None] | None = None,
     known: ArrayLike | None = None,
     known_policy: ArrayLike | None = None,
+    known_value: ArrayLike | None = None,
 ) -> HJBSolution:
     """Solve ``min_u {grad V . F + C + sigma 1_Xd} = kappa V`` on a grid by policy iteration.
 
@@ -699,13 +713,15 @@ def solve_hjb(
     callback : callable, optional
         ``callback(iteration, value, policy)`` after each evaluation.
     known : array_like of bool, shape grid.shape, optional
-        Nodes where the exact solution is known to be ``V = 0`` with the policy
-        ``known_policy`` (a Dirichlet region: e.g. :func:`densafe.engine.nominal_region`,
-        the nodes from which the nominal controller runs at zero cost and penalty). Their
-        rows become ``kappa V = 0`` and their policy is never improved; every other row is
-        the upwind scheme as before.
+        Nodes where the solution is given: ``V = known_value`` (0 by default) with the
+        policy ``known_policy`` (a Dirichlet region: e.g. :func:`densafe.engine.nominal_loops`,
+        the nodes from which the nominal controller's own loop stays far from the
+        penalty, with its cost). Their rows become ``kappa V = kappa known_value`` and their
+        policy is never improved; every other row is the upwind scheme as before.
     known_policy : array_like, shape (m, *grid.shape), optional
         The policy at the ``known`` nodes (read only there); required with ``known``.
+    known_value : array_like, shape grid.shape, optional
+        ``V`` at the ``known`` nodes (read only there; finite, ``>= 0``); 0 when None.
 
     Returns
     -------
@@ -744,7 +760,7 @@ def solve_hjb(
         grid, dynamics, cost, kappa, u_lo, u_hi, sigma, danger, initial_value, initial_policy,
         settings)
     m = lo.size
-    fix = _check_known(grid, known, known_policy, lo, hi)
+    fix = _check_known(grid, known, known_policy, lo, hi, known_value)
     levels: list[dict[str, Any]] = []
     t_coarse = 0.0
     coarse = _coarser(grid) if (st.multilevel and V is None and u_init is None
@@ -767,12 +783,12 @@ def solve_hjb(
         u = improver.improve(np.zeros(grid.shape) if V is None else V, None)
         trace.t_imp += time.perf_counter() - t0
     if fix is not None:
-        improver = _KnownImprover(improver, *fix)
+        improver = _KnownImprover(improver, fix[0], fix[1])
         u = improver.pin(u)
     V, u, converged, info, message = _iterate(
         grid, dynamics, cost, k, pen, V, u, improver, max(st.policy_tol, improver.resolution),
         np.ascontiguousarray(np.maximum(hi - lo, 1e-300)), st, trace, callback,
-        None if fix is None else fix[0])
+        None if fix is None else (fix[0], k * fix[2]))
     total = time.perf_counter() - t_start
     return HJBSolution(
         grid=grid,
@@ -869,7 +885,7 @@ def _iterate(grid: Grid, dynamics: Dynamics, cost: Cost, k: float, pen: Array,
              V: Array | None, u: Array, improver: _Improver, pol_tol: float, span: Array,
              st: HJBSettings, trace: _Trace,
              callback: Callable[[int, Array, Array], None] | None,
-             known: NDArray[np.bool_] | None = None,
+             known: tuple[NDArray[np.bool_], Array] | None = None,
              ) -> tuple[Array, Array, bool, LinearSolveInfo, str]:
     """Policy iteration from the policy ``u``: ``(V, u, converged, last solve, message)``."""
     m = u.shape[0]
