@@ -68,6 +68,7 @@ from densafe.problem import ControlAffine, SafeControlProblem
 from densafe.verify import (
     RunJudge,
     RunSummary,
+    _first_exit,
     clopper_pearson,
     exit_side,
     outside_grid,
@@ -457,10 +458,9 @@ class _Record:
         new = live & bad & (t_un < 0)
         t_un[new] = (k + 1) * dt
         self.left |= live & outside_grid(xn, self.grid)
-        fresh = live & (self.side < 0)
-        if self.grid is not None and fresh.any():
-            self.side[fresh] = exit_side(xn[:, fresh], self.grid)
-            self.t_left[fresh & (self.side >= 0)] = (k + 1) * dt
+        if self.grid is not None:
+            run = np.flatnonzero(live)
+            _first_exit(self.side, self.t_left, run, xn[:, run], self.grid, (k + 1) * dt)
         if self.judge.goal_mode == "ever":
             self.goal |= live & self.judge.at_goal(xn)
         return xn
