@@ -6,7 +6,9 @@ vectorized right-hand side ``f(x)``; they are the integrators of the rollouts
 The compiled kernels (the fused rollout of :mod:`densafe.density.rollout` and the Monte
 Carlo kernel of :mod:`densafe.verify`) integrate one state at a time with the same stages
 and the same roundings, through the inlined pieces :func:`rk4_stage` and
-:func:`rk4_update` (so the engines agree bit for bit).
+:func:`rk4_update` (so the engines agree bit for bit). The same kernels price an input
+with the inlined :func:`quad_diff`, the quadratic ``(u - v)^T R (u - v)`` of the cost
+eq. (26) and of the input-box test ``(clip(u) - u)^T R (clip(u) - u)``.
 
 RK4 (Butcher tableau ``c = (0, 1/2, 1/2, 1)``, ``b = (1, 2, 2, 1) / 6``)::
 
@@ -27,7 +29,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["euler_step", "rk4_stage", "rk4_step", "rk4_update"]
+__all__ = ["euler_step", "quad_diff", "rk4_stage", "rk4_step", "rk4_update"]
 
 Array = NDArray[np.float64]
 
@@ -94,3 +96,16 @@ def rk4_update(x, k1, k2, k3, k4, h6):  # type: ignore[no-untyped-def]
     """``x + h6 (k1 + 2 (k2 + k3) + k4)`` for one coordinate (``h6 = h / 6``): the RK4
     update, inlined into the compiled kernels."""
     return x + h6 * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+@numba.njit(inline="always")
+def quad_diff(u, v, R):  # type: ignore[no-untyped-def]
+    """``(u - v)^T R (u - v)`` for ``u``, ``v`` (m,) and ``R`` (m, m), a scalar, summed as
+    ``sum_a sum_b (u_a - v_a) R_ab (u_b - v_b)`` in that order; inlined into the compiled
+    kernels: eq. (26)'s ``|u - u0|^2_R`` with ``v = u0``, and the input-box test
+    ``(clip(u) - u)^T R (clip(u) - u)`` with ``u`` the clipped input and ``v`` the raw one."""
+    q = 0.0
+    for a in range(u.shape[0]):
+        for b in range(u.shape[0]):
+            q += (u[a] - v[a]) * R[a, b] * (u[b] - v[b])
+    return q

@@ -40,7 +40,7 @@ from scipy import stats
 from densafe._jitcache import cached
 from densafe.errors import InvalidArgumentType, InvalidInput
 from densafe.grid import Grid, cell_corners, corner_sum, off_lattice
-from densafe.integrators import rk4_stage, rk4_step, rk4_update
+from densafe.integrators import quad_diff, rk4_stage, rk4_step, rk4_update
 from densafe.policy import GridPolicy
 from densafe.problem import QuadraticCost, SafeControlProblem
 from densafe.resources import check_memory, check_steps
@@ -427,10 +427,7 @@ def _make_mc(ndim: int, use_grid: bool) -> Any:
                         else:
                             for a in range(m):
                                 u0[a] = 0.0
-                        q = 0.0  # eq. (26): (u - u0)^T R (u - u0)
-                        for a in range(m):
-                            for b in range(m):
-                                q += (u[a] - u0[a]) * R[a, b] * (u[b] - u0[b])
+                        q = quad_diff(u, u0, R)  # eq. (26): (u - u0)^T R (u - u0)
                         c += wt * q * dt
                         wt *= decay
                         rhs(xs, u, p, k1)
