@@ -121,8 +121,9 @@ def test_deposit_is_kde_scatter_for_one_sample():
 
 @numba.njit
 def _deposit_one(x, w, lo, dx, shape, strides, per, h, out, L):
-    n = x.shape[0]
-    return K.deposit(x, w, lo, dx, shape, strides, per, h, True, out, np.zeros((n, L)),
+    n = x.shape[0]  # as the fused rollout calls it: one sample, the whole grid
+    return K.deposit(x.reshape((n, 1)), np.full(1, w), 0, 1, lo, dx, shape, strides, per, h,
+                     True, out, 0, shape[0], np.empty(0), np.zeros((n, L)),
                      np.zeros((n, L), np.int64), np.zeros(n, np.int64),
                      np.zeros(max(n - 2, 0) + 1, np.int64), np.empty(max(n - 2, 0) + 1),
                      np.empty(max(n - 2, 0) + 1, np.int64))

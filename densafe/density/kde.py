@@ -386,6 +386,26 @@ def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, o
     idx = np.zeros(n_out + 1, np.int64)
     pw = np.empty(n_out + 1)
     poff = np.empty(n_out + 1, np.int64)
+    return deposit(samples, weights, s0, s1, lo, dx, shape, strides, periodic, h, normalize,
+                   out, r0, r1, oterm, wbuf, ibuf, cnt, idx, pw, poff)
+
+
+@numba.njit(inline="always")
+def deposit(samples, weights, s0, s1, lo, dx, shape, strides, periodic, h, normalize, out,  # type: ignore[no-untyped-def]
+            r0, r1, oterm, wbuf, ibuf, cnt, idx, pw, poff):
+    """The per-sample loop of :func:`_scatter` (its arguments, the same result) with the
+    scratch arrays passed in: ``wbuf``, ``ibuf`` (n, L) (L: :func:`support_length`),
+    ``cnt`` (n,), ``idx``, ``pw``, ``poff`` (max(n - 2, 0) + 1,).
+
+    Inlined into :func:`_scatter` and into compiled callers that deposit one sample at a
+    time (the fused rollout-and-scatter kernel of :mod:`densafe.density.rollout`: ``samples``
+    the state as a column (n, 1), ``weights`` its mass (1,), ``s0, s1 = 0, 1``, the whole
+    grid ``r0, r1 = 0, shape[0]`` and an empty ``oterm``, so that the outflow
+    ``w (1 - frac)`` is returned). One body serves both: an inlined helper called per
+    sample costs a reference count per array argument and sample (1.3x slower scatter).
+    """
+    n = samples.shape[0]
+    n_out = max(n - 2, 0)  # axes walked by the odometer; the last two are nested loops
     whole = r0 <= 0 and r1 >= shape[0]
     terms = oterm.shape[0] > 0
     outflow = 0.0
@@ -500,6 +520,8 @@ def _scatter(samples, weights, lo, dx, shape, strides, periodic, h, normalize, o
                 pw[j + 1] = pw[j] * wbuf[j, idx[j]]
                 poff[j + 1] = poff[j] + ibuf[j, idx[j]] * strides[j]
     return outflow
+
+
 
 
 def _scatter_slabs(samples: Array, weights: Array, lo: Array, dx: Array, shape: Any,
@@ -709,110 +731,6 @@ def _kde_query(q, s, w, keys, origin, width, h, ncell, cstride, per, period, out
             if k < 0:
                 break
         out[j] = total
-
-
-@numba.njit(inline="always")
-def deposit(x, w, lo, dx, shape, strides, periodic, h, normalize, out, wbuf, ibuf, cnt,  # type: ignore[no-untyped-def]
-            idx, pw, poff):
-    """Add one sample's kernel ``w K_h(. - x)`` to the flat node field ``out`` and return
-    its outflow ``w (1 - frac)``: :func:`_scatter` on the whole grid for one sample ``x``
-    (n,), the same arithmetic (normalized on the lattice, wrapped on periodic axes).
-
-    For compiled callers (the fused rollout-and-scatter kernel of
-    :mod:`densafe.density.rollout`); the scratch arrays are those of :func:`_scatter`:
-    ``wbuf``, ``ibuf`` (n, L), ``cnt`` (n,), ``idx``, ``pw``, ``poff`` (max(n - 2, 0) + 1,).
-    """
-    n = x.shape[0]
-    if w == 0.0:
-        return 0.0
-    frac = 1.0
-    for k in range(n):
-        xk = x[k]
-        lok = lo[k]
-        dxk = dx[k]
-        hk = h[k]
-        nk = shape[k]
-        per = periodic[k]
-        if per:
-            Lp = nk * dxk
-            y = xk - lok
-            y = y - Lp * np.floor(y / Lp)
-            if y >= Lp:
-                y = 0.0
-            xk = lok + y
-        a = int(np.ceil((xk - hk - lok) / dxk))
-        b = int(np.floor((xk + hk - lok) / dxk))
-        c = 0
-        fk = 0.0
-        if per or not (b < 0 or a > nk - 1):
-            norm = 0.75 / hk  # eq. (23): 3 / (4 h_k)
-            z = 0.0
-            inside = 0.0
-            for i in range(a, b + 1):
-                d = (lok + i * dxk - xk) / hk
-                v = 1.0 - d * d
-                kv = norm * v if v > 0.0 else 0.0
-                z += kv
-                if per:
-                    ii = i % nk
-                elif 0 <= i < nk:
-                    ii = i
-                else:
-                    continue
-                wbuf[k, c] = kv
-                ibuf[k, c] = ii
-                inside += kv
-                c += 1
-            if normalize and z > 0.0:
-                scale = 1.0 / (z * dxk)
-                for j in range(c):
-                    wbuf[k, j] *= scale
-                fk = inside * scale * dxk
-            else:
-                fk = inside * dxk
-        cnt[k] = c
-        frac *= fk
-        if c == 0:
-            frac = 0.0
-            break
-    outflow = w * (1.0 - frac)
-    if frac == 0.0:
-        return outflow
-    if n == 1:
-        for c in range(cnt[0]):
-            out[ibuf[0, c]] += w * wbuf[0, c]
-        return outflow
-    n_out = n - 2
-    ka = n - 2
-    kb = n - 1
-    sa = strides[ka]
-    pw[0] = w
-    poff[0] = 0
-    for k in range(n_out):
-        idx[k] = 0
-        pw[k + 1] = pw[k] * wbuf[k, 0]
-        poff[k + 1] = poff[k] + ibuf[k, 0] * strides[k]
-    while True:
-        p = pw[n_out]
-        o = poff[n_out]
-        for c1 in range(cnt[ka]):
-            p1 = p * wbuf[ka, c1]
-            o1 = o + ibuf[ka, c1] * sa
-            for c2 in range(cnt[kb]):
-                out[o1 + ibuf[kb, c2]] += p1 * wbuf[kb, c2]
-        k = n_out - 1
-        while k >= 0:
-            idx[k] += 1
-            if idx[k] < cnt[k]:
-                break
-            idx[k] = 0
-            k -= 1
-        if k < 0:
-            break
-        for j in range(k, n_out):
-            pw[j + 1] = pw[j] * wbuf[j, idx[j]]
-            poff[j + 1] = poff[j] + ibuf[j, idx[j]] * strides[j]
-    return outflow
 
 
 def support_length(h: Array, dx: Array) -> int:

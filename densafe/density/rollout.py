@@ -331,6 +331,9 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
             idx = np.zeros(max(n - 2, 0) + 1, np.int64)
             pw = np.empty(max(n - 2, 0) + 1)
             poff = np.empty(max(n - 2, 0) + 1, np.int64)
+            x2 = x.reshape((n, 1))  # the state as a column, the sample of deposit
+            wone = np.empty(1)  # its mass
+            noterm = np.empty(0)  # deposit returns the outflow
             prev = np.empty(n)
         for i in range(i0, i1):
             for a in range(n):
@@ -340,8 +343,10 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
                     prev[a] = x[a]
                 if s0 == 0:  # the sample at t = 0 (its danger test is the caller's)
                     wj = tw[i] * masses[0]
-                    gacc[0] += deposit(x, wj, klo, kdx, kshape, kstrides, kper, kh, True,
-                                       tout, wbuf, ibuf, cnt, idx, pw, poff)
+                    wone[0] = wj
+                    gacc[0] += deposit(x2, wone, 0, 1, klo, kdx, kshape, kstrides, kper, kh,
+                                       True, tout, 0, kshape[0], noterm, wbuf, ibuf, cnt, idx,
+                                       pw, poff)
                     for a in range(n):
                         if not kper[a]:
                             if x[a] < klo[a]:
@@ -451,8 +456,10 @@ def _make_fused(ndim: int, euler_method: bool, kde: bool = False) -> Any:
                                     vm[i] = d
                                     break
                         wj = tw[i] * masses[j]
-                        gacc[0] += deposit(x, wj, klo, kdx, kshape, kstrides, kper, kh, True,
-                                           tout, wbuf, ibuf, cnt, idx, pw, poff)
+                        wone[0] = wj
+                        gacc[0] += deposit(x2, wone, 0, 1, klo, kdx, kshape, kstrides, kper, kh,
+                                           True, tout, 0, kshape[0], noterm, wbuf, ibuf, cnt, idx,
+                                           pw, poff)
                         for a in range(n):
                             prev[a] = x[a]
                             if not kper[a]:
