@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from densafe.grid import Grid
-from densafe.hjb.compact import UpwindSystem
+from densafe.hjb.compact import TransposedUpwindSystem, UpwindSystem
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil, system_matrix
 
@@ -193,3 +193,68 @@ def test_slabs_change_nothing(monkeypatch):
     whole = solve_hjb(grid, **kw)
     np.testing.assert_array_equal(sliced.value, whole.value)
     np.testing.assert_array_equal(sliced.policy, whole.policy)
+
+
+# ------------------------------------------------------------ the transposed system
+@pytest.mark.parametrize("shape, periodic", CASES)
+def test_transposed_is_the_transpose_and_its_ilu_the_transposed_tables(shape, periodic):
+    """``UpwindSystem.transposed()``: the matrix ``M^T`` entry by entry (against the dense
+    transpose and the slot table's ``transpose()``), and in the natural order the same
+    ILU(0) sweeps as the transposed slot table's own factors (the pivots are symmetric)."""
+    grid, f = _case(shape, periodic, 9)
+    st = UpwindStencil(grid)
+    T = UpwindSystem(st, f, 0.3, ordering="natural").transposed()
+    dense = system_matrix(grid, f, 0.3).toarray().T
+    rng = np.random.default_rng(10)
+    x, b = rng.normal(size=grid.size), rng.normal(size=grid.size)
+    scale = np.max(np.abs(dense)) * np.max(np.abs(x))
+    assert np.max(np.abs(T.matvec(x) - dense @ x)) <= 1e-14 * scale
+    assert np.max(np.abs(T.residual(x, b) - (b - dense @ x))) <= 1e-14 * scale
+    assert T._S is None and T.base._S is None
+    ref = StencilSystem.from_drift(st, f, 0.3).transpose()
+    mine, theirs = T.split_ilu("natural"), ref.split_ilu("natural")
+    np.testing.assert_allclose(T.dinv, ref._ilu["natural"].dinv, rtol=1e-14)  # summation order
+    for name in ("lower", "upper", "upper_times", "apply"):
+        a = getattr(mine, name)(x, np.empty_like(x))
+        c = getattr(theirs, name)(x, np.empty_like(x))
+        assert np.max(np.abs(a - c)) <= 1e-12 * max(np.max(np.abs(c)), 1.0), name
+    assert mine.true_norm2(x) == pytest.approx(theirs.true_norm2(x), rel=1e-12)
+    # the slot table and the diagonal, made on demand, are the transpose's
+    np.testing.assert_array_equal(T.diagonal, ref.diagonal)
+    np.testing.assert_array_equal(T.S, ref.S)
+    assert T.base._S is None  # M's table is not kept for it
+
+
+@pytest.mark.parametrize("shape, periodic", CASES)
+@pytest.mark.parametrize("ordering", ["auto", "natural"])
+def test_transposed_solves_without_a_slot_table(shape, periodic, ordering):
+    grid, f = _case(shape, periodic, 11)
+    st = UpwindStencil(grid)
+    settings = LinearSolverSettings(rtol=1e-12, ordering=ordering)
+    b = np.random.default_rng(12).normal(size=grid.size)
+    exact = np.linalg.solve(system_matrix(grid, f, 0.3).toarray().T, b)
+    T = UpwindSystem(st, f, 0.3, ordering=ordering).transposed()
+    x, info = solve_linear(T, b, settings=settings)
+    assert info.converged and info.method == "bicgstab+ilu0"
+    assert T._S is None
+    assert np.max(np.abs(x - exact)) <= 1e-9 * np.max(np.abs(exact))
+    x0 = exact + 1e-3 * np.random.default_rng(13).normal(size=grid.size)
+    xw, infow = solve_linear(T, b, x0=x0, settings=settings)
+    assert infow.converged and np.max(np.abs(xw - exact)) <= 1e-9 * np.max(np.abs(exact))
+    # another solver builds the transposed table and agrees
+    xj, infoj = solve_linear(T, b, settings=LinearSolverSettings(preconditioner="jacobi",
+                                                                 rtol=1e-12, maxiter=20000))
+    assert infoj.converged and np.max(np.abs(xj - exact)) <= 1e-9 * np.max(np.abs(exact))
+
+
+def test_transposed_holds_no_more_than_the_compact_tables():
+    grid, f = _case((20, 18, 16, 14), (False, False, True, False), 8)
+    T = UpwindSystem(UpwindStencil(grid), f, 0.2).transposed()
+    solve_linear(T, np.ones(grid.size))
+    nb = T.nbytes()
+    assert "S" not in nb
+    seam = nb.pop("seam")
+    assert sum(nb.values()) == (8 * grid.ndim + 32) * grid.size  # shared H, diag, dinv; t, y
+    assert seam <= 2 * 64 * 2 * (grid.size // grid.shape[2])
+    with pytest.raises(ValueError, match="base"):
+        TransposedUpwindSystem(StencilSystem.from_drift(UpwindStencil(grid), f, 0.2))

@@ -46,6 +46,7 @@ from densafe.density.rollout import (
 from densafe.density.semilagrangian import DEFAULT_CFL, semi_lagrangian_chain
 from densafe.errors import InvalidArgumentType, InvalidInput, SolverFailure
 from densafe.grid import Grid
+from densafe.hjb.compact import UpwindSystem
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil, system_matrix
 from densafe.integrators import rk4_step
@@ -710,11 +711,16 @@ def _drift_on_grid(grid: Grid, dynamics: Any, policy: Any) -> Array:
 
 
 def _transposed_system(grid: Grid, drift: Array, kappa: float, solver: str) -> Any:
-    """``(kappa I - A_u)^T``: a CSC matrix for the direct solve, else the stencil form."""
+    """``(kappa I - A_u)^T``: a CSC matrix for the direct solve, else the compact form.
+
+    The iterative solve is the HJB step's own BiCGSTAB/ILU(0) on the transpose of the
+    compact upwind system (:class:`densafe.hjb.compact.TransposedUpwindSystem`: ``M``'s
+    tables read column-wise, ILU(0) the transpose of ``M``'s, in ``M``'s reflection),
+    64 B/node in 4-D against 152 for a transposed slot table and its factors.
+    """
     if solver == "direct" or (solver == "auto" and grid.size <= 20_000):
         return system_matrix(grid, drift, kappa).T.tocsc()
-    # the HJB step's own solver on the transposed stencil (an M-matrix too)
-    return StencilSystem.from_drift(UpwindStencil(grid), drift, kappa).transpose()
+    return UpwindSystem(UpwindStencil(grid), drift, kappa).transposed()
 
 
 def _solve_transposed(grid: Grid, system: Any, phi: Array,
@@ -772,7 +778,7 @@ def density_adjoint(
     supply : Supply
     kappa : float
     solver : {"auto", "direct", "iterative"}
-        SuperLU, or the HJB step's BiCGSTAB/ILU(0) on the transposed stencil; "auto" picks
+        SuperLU, or the HJB step's BiCGSTAB/ILU(0) on the transposed compact system; "auto" picks
         direct up to 20000 nodes.
     rtol : float
         Relative residual of the iterative solver (``scheme="upwind"``); relative error

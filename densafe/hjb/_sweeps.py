@@ -244,3 +244,129 @@ def _eisenstat(F, G, d, dinv, st, wr, wc, wv, v, t, y, out):  # type: ignore[no-
         y[i] = prev
         out[i] = t[i] + prev
     return out
+
+
+# ------------------------------------------------------- compact form, transposed
+# The transpose ``M^T`` of a compact system ``M`` (``densafe.hjb.compact.
+# TransposedUpwindSystem``) in the same reflected order: its strictly lower part is
+# ``U^T`` and its upper part ``L^T``, so row ``i`` reads the couplings *into* ``i``:
+# ``U^T[i, i - s_a] = -max(H[i - s_a, a], 0)`` and ``L^T[i, i + s_a] = min(H[i + s_a, a], 0)``
+# (a positive ``H[k, a]`` couples ``k`` forward to ``k + s_a``, a negative one backward,
+# and both are 0 past an edge or across a seam, so no bounds test beyond ``[0, N)``).
+# ILU(0)'s pivots are symmetric in ``a_ik a_ki``, so ``M^T``'s ILU(0) in this order is
+# ``P^T`` with the same ``dinv``: ``Lh' = D~^{-1} U^T``, ``Uh' = D~^{-1} L^T``.
+@numba.njit(cache=True, fastmath=_FM)
+def _ct_lower(H, dinv, st, b, y):  # type: ignore[no-untyped-def]
+    """``y = (I + Lh')^{-1} D~^{-1} b``, ``Lh' = D~^{-1} U^T`` (forward sweep)."""
+    N, nd = H.shape
+    last = nd - 1
+    prev = 0.0
+    for i in range(N):
+        s = b[i]
+        for a in range(last):
+            j = i - st[a]
+            if j >= 0:
+                s += max(H[j, a], 0.0) * y[j]
+        hl = max(H[i - 1, last], 0.0) if i > 0 else 0.0
+        prev = dinv[i] * (s + hl * prev)
+        y[i] = prev
+    return y
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _ct_upper(H, dinv, st, z, y):  # type: ignore[no-untyped-def]
+    """``y = (I + Uh')^{-1} z``, ``Uh' = D~^{-1} L^T`` (backward sweep; in place allowed).
+    Also Eisenstat's first sweep."""
+    N, nd = H.shape
+    last = nd - 1
+    prev = 0.0
+    for i in range(N - 1, -1, -1):
+        s = 0.0
+        for a in range(last):
+            j = i + st[a]
+            if j < N:
+                s += min(H[j, a], 0.0) * y[j]
+        hl = min(H[i + 1, last], 0.0) if i + 1 < N else 0.0
+        prev = z[i] - dinv[i] * (s + hl * prev)
+        y[i] = prev
+    return y
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _ct_upper_times(H, dinv, st, x, out):  # type: ignore[no-untyped-def]
+    """``out = (I + Uh') x``."""
+    N, nd = H.shape
+    for i in range(N):
+        s = 0.0
+        for a in range(nd):
+            j = i + st[a]
+            if j < N:
+                s += min(H[j, a], 0.0) * x[j]
+        out[i] = x[i] + dinv[i] * s
+    return out
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _ct_true_norm2(H, dinv, st, r):  # type: ignore[no-untyped-def]
+    """``||D~ (I + Lh') r||^2 = sum_i (r_i / dinv_i - sum_a max(H[i - s_a, a], 0)
+    r_{i - s_a})^2``."""
+    N, nd = H.shape
+    acc = 0.0
+    for i in range(N):
+        s = r[i] / dinv[i]
+        for a in range(nd):
+            j = i - st[a]
+            if j >= 0:
+                s -= max(H[j, a], 0.0) * r[j]
+        acc += s * s
+    return acc
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _ct_residual(H, diag, st, wr, wc, wv, x, b, out):  # type: ignore[no-untyped-def]
+    """``out = b - M^T x`` (reflected order; ``(wr, wc, wv)`` the transposed raw seam
+    couplings)."""
+    N, nd = H.shape
+    for i in range(N):
+        s = b[i] - diag[i] * x[i]
+        for a in range(nd):
+            j = i - st[a]
+            if j >= 0:
+                s += max(H[j, a], 0.0) * x[j]
+            k = i + st[a]
+            if k < N:
+                s -= min(H[k, a], 0.0) * x[k]
+        out[i] = s
+    for e in range(wr.shape[0]):
+        out[wr[e]] -= wv[e] * x[wc[e]]
+    return out
+
+
+@numba.njit(cache=True, fastmath=_FM)
+def _ct_eisenstat(H, d, dinv, st, wr, wc, wv, v, t, y, out):  # type: ignore[no-untyped-def]
+    """:func:`_eisenstat` of the transposed compact system: ``t = (I + Uh')^{-1} v``,
+    ``y = (I + Lh')^{-1} (v + c t + D~^{-1} W^T t)``, ``out = t + y`` (``d = diag(A)``,
+    ``(wr, wc, wv)`` the transposed seam list times ``dinv`` of its rows, sorted by row)."""
+    N, nd = H.shape
+    last = nd - 1
+    _ct_upper(H, dinv, st, v, t)
+    ne = wr.shape[0]
+    e = 0
+    prev = 0.0
+    for i in range(N):
+        ti = t[i]
+        di = dinv[i]
+        s = v[i] + (d[i] * di - 2.0) * ti
+        while e < ne and wr[e] == i:
+            s += wv[e] * t[wc[e]]
+            e += 1
+        acc = 0.0
+        for a in range(last):
+            j = i - st[a]
+            if j >= 0:
+                acc += max(H[j, a], 0.0) * y[j]
+        hl = max(H[i - 1, last], 0.0) if i > 0 else 0.0
+        prev = s + di * (acc + hl * prev)
+        y[i] = prev
+        out[i] = ti + prev
+    return out

@@ -48,6 +48,12 @@ from densafe.hjb._sweeps import (
     _c_true_norm2,
     _c_upper,
     _c_upper_times,
+    _ct_eisenstat,
+    _ct_lower,
+    _ct_residual,
+    _ct_true_norm2,
+    _ct_upper,
+    _ct_upper_times,
     _eisenstat,
 )
 from densafe.hjb.operator import UpwindStencil
@@ -60,7 +66,7 @@ from densafe.hjb.stencil import (
     _reflection_score,
 )
 
-__all__ = ["UpwindSystem"]
+__all__ = ["TransposedUpwindSystem", "UpwindSystem"]
 
 Array = NDArray[np.float64]
 
@@ -362,6 +368,11 @@ class UpwindSystem(StencilSystem):
             return None
         return _CompactILU(self)
 
+    def transposed(self) -> TransposedUpwindSystem:
+        """``M^T`` on the same compact tables (no slot table; the discrete adjoint's
+        matrix): :class:`TransposedUpwindSystem`. The tables are shared, not copied."""
+        return TransposedUpwindSystem(self)
+
 
 class _CompactILU:
     """:class:`densafe.hjb.stencil.SplitILU` of an :class:`UpwindSystem`."""
@@ -397,3 +408,141 @@ class _CompactILU:
     def true_norm2(self, r: Array) -> float:
         s = self.s
         return float(_c_true_norm2(s.H, s.dinv, s.strides, r))
+
+
+class TransposedUpwindSystem(StencilSystem):
+    """``(kappa I - A_u)^T`` on the compact tables of an :class:`UpwindSystem`.
+
+    The discrete adjoint's matrix without a slot table: row ``i`` of ``M^T`` gathers the
+    couplings that point *into* node ``i`` from the neighbours' rows of ``H`` (one on each
+    side per axis at most), in the reflected order of ``M``. ILU(0) of ``M^T`` in that
+    order is the transpose of ``M``'s ILU(0) (the pivots ``D~_i = a_ii - sum a_ik a_ki /
+    D~_k`` are symmetric in the two couplings), so ``dinv`` serves both and the solve
+    holds ``8 n + 32`` B/node [64 in 4-D] against ``8 (2n+1) + 16 n + 16`` [152] for the
+    transposed slot table and its factors (and 72 more while that table is built from
+    ``M``'s). Eisenstat's trick as for ``M`` (:func:`densafe.hjb._sweeps._ct_eisenstat`).
+    Other solvers and orderings build the transposed slot table on first use.
+
+    Parameters
+    ----------
+    base : UpwindSystem
+        ``M``; its tables are shared, not copied.
+    """
+
+    def __init__(self, base: UpwindSystem) -> None:
+        if not isinstance(base, UpwindSystem):
+            raise InvalidInput(f"`base` must be an UpwindSystem, got {type(base).__name__}")
+        n = base.nd
+        K = 2 * n + 1
+        rows, cols = base.seam_cols, base.seam_rows  # entry (i, j) of M is (j, i) of M^T
+        slots = K - 1 - base.seam_slots
+        order = np.lexsort((cols, rows))
+        self._init(None, base.shape, base.periodic, rows[order], slots[order], cols[order],
+                   base.seam_vals[order])
+        self.base = base
+        self.ordering = base.ordering
+        self.flips = base.flips
+        self.strides = base.strides
+        self.H, self.diag, self.dinv = base.H, base.diag, base.dinv
+        wr, wc, wraw = base._wc, base._wr, base._wraw
+        order = np.lexsort((wc, wr))
+        self._wr = np.ascontiguousarray(wr[order])
+        self._wc = np.ascontiguousarray(wc[order])
+        self._wraw = np.ascontiguousarray(wraw[order])
+        self._wv = self._wraw * self.dinv[self._wr]
+        self._t = np.empty(0)
+        self._y = np.empty(0)
+
+    @property
+    def S(self) -> Array:
+        """The transposed in-range slot table (natural order), made only when asked for."""
+        if self._S is None:
+            held = self.base._S
+            self._S = StencilSystem._from_parts(
+                self.base.S, self.shape, self.periodic, self.base.seam_rows,
+                self.base.seam_slots, self.base.seam_cols, self.base.seam_vals).transpose().S
+            self.base._S = held  # M's table is not kept for M^T's sake
+        return self._S
+
+    @property
+    def size(self) -> int:
+        return int(self.H.shape[0])
+
+    @property
+    def diagonal(self) -> Array:
+        """``(N,)`` the diagonal in the natural order (equal to ``M``'s)."""
+        if self._diagonal is None:
+            self._diagonal = np.ascontiguousarray(
+                _reflect_vector(self.diag, self.shape, self.flips))
+        return self._diagonal
+
+    def nbytes(self) -> dict[str, int]:
+        """The shared compact tables, this system's seam lists and sweep scratch, and a
+        slot table only once one was built."""
+        out = {"H": self.H.nbytes, "diag": self.diag.nbytes, "dinv": self.dinv.nbytes,
+               "seam": sum(a.nbytes for a in (self.seam_rows, self.seam_slots, self.seam_cols,
+                                              self.seam_vals, self._wr, self._wc,
+                                              self._wraw, self._wv)),
+               "scratch": self._t.nbytes + self._y.nbytes}
+        if self._S is not None:
+            out.update(super().nbytes())
+        return out
+
+    def residual(self, x: Array, b: Array) -> Array:
+        """``b - M^T @ x`` from the compact tables."""
+        fl = self.flips
+        x = _reflect_vector(np.ascontiguousarray(x, dtype=float), self.shape, fl)
+        b = _reflect_vector(np.ascontiguousarray(b, dtype=float), self.shape, fl)
+        r = _ct_residual(self.H, self.diag, self.strides, self._wr, self._wc, self._wraw,
+                         x, b, np.empty_like(x))
+        out: Array = _reflect_vector(r, self.shape, fl)
+        return out
+
+    def matvec(self, x: Array) -> Array:
+        """``M^T @ x`` from the compact tables."""
+        x = np.ascontiguousarray(x, dtype=float)
+        out: Array = -self.residual(x, np.zeros_like(x))
+        return out
+
+    def split_ilu(self, ordering: str = "auto") -> SplitILU | None:
+        if ordering != self.ordering:
+            return super().split_ilu(ordering)
+        if not (bool(np.all(self.dinv > 0)) and bool(np.all(np.isfinite(self.dinv)))):
+            return None
+        return _TransposedILU(self)
+
+
+class _TransposedILU:
+    """:class:`densafe.hjb.stencil.SplitILU` of a :class:`TransposedUpwindSystem`."""
+
+    def __init__(self, system: TransposedUpwindSystem) -> None:
+        self.s = system
+        self.flips = system.flips
+        if system._t.shape[0] != system.size:
+            system._t = np.empty(system.size)
+            system._y = np.empty(system.size)
+
+    def lower(self, b: Array, out: Array) -> Array:
+        s = self.s
+        r: Array = _ct_lower(s.H, s.dinv, s.strides, b, out)
+        return r
+
+    def upper(self, y: Array, out: Array) -> Array:
+        s = self.s
+        r: Array = _ct_upper(s.H, s.dinv, s.strides, y, out)
+        return r
+
+    def upper_times(self, x: Array, out: Array) -> Array:
+        s = self.s
+        r: Array = _ct_upper_times(s.H, s.dinv, s.strides, x, out)
+        return r
+
+    def apply(self, v: Array, out: Array) -> Array:
+        s = self.s
+        r: Array = _ct_eisenstat(s.H, s.diag, s.dinv, s.strides, s._wr, s._wc, s._wv, v,
+                                 s._t, s._y, out)
+        return r
+
+    def true_norm2(self, r: Array) -> float:
+        s = self.s
+        return float(_ct_true_norm2(s.H, s.dinv, s.strides, r))
