@@ -28,7 +28,7 @@ from densafe.grid import Grid
 from densafe.hjb import HJBSettings, solve_hjb
 from densafe.integrators import rk4_stage, rk4_update
 from densafe.policy import GridPolicy
-from densafe.problem import SafeControlProblem
+from densafe.problem import ControlAffine, SafeControlProblem
 from densafe.supply import as_generator
 
 __all__ = ["Engine", "SerialEngine", "nominal_region", "Primal", "Dual", "DensityMethod",
@@ -109,8 +109,10 @@ class Engine:
         """The whole field for the returned result (on the root; may be empty elsewhere)."""
         return block
 
-    def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
+    def solve(self, penalty: Array | float, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Primal:
+        """Policy iteration with the penalty ``penalty 1_Xd`` (a field of local blocks or
+        one number), warm-started from ``value`` / ``policy``."""
         raise NotImplementedError
 
     def kde(self, policy: Array, options: dict[str, Any]) -> DensityResult:
@@ -135,6 +137,11 @@ class Engine:
 
     def close(self) -> None:
         pass
+
+
+#: Nodes per batch of the adjoint's drift (typed dynamics): the dynamics' temporaries on
+#: the whole grid were 96 B/node for the Segway, above the adjoint's solve.
+_ADJOINT_SLAB = 1 << 14
 
 
 class SerialEngine(Engine):
@@ -166,7 +173,7 @@ class SerialEngine(Engine):
         self.known = region
         self.known_policy = np.clip(u, p.u_lo.reshape(bshape), p.u_hi.reshape(bshape))
 
-    def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
+    def solve(self, penalty: Array | float, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Primal:
         p = self.problem
         sol = solve_hjb(self.grid, dynamics=p.dynamics, cost=p.cost, kappa=p.kappa,
@@ -195,7 +202,13 @@ class SerialEngine(Engine):
         flat = policy.reshape(policy.shape[0], -1)
 
         def drift(x: Array) -> Array:  # x: all nodes, (n, N); made and dropped by the
-            f = np.asarray(p.dynamics(x, flat), dtype=float)  # adjoint before its solve
+            if not isinstance(p.dynamics, ControlAffine):  # adjoint before its solve
+                f = np.asarray(p.dynamics(x, flat), dtype=float)
+            else:  # typed dynamics are pointwise: their temporaries a slab at a time
+                f = np.empty(x.shape)
+                for a in range(0, x.shape[1], _ADJOINT_SLAB):
+                    sl = slice(a, a + _ADJOINT_SLAB)
+                    f[:, sl] = p.dynamics(x[:, sl], flat[:, sl])
             f[:, known] = 0.0
             return f
 

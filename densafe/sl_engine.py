@@ -101,7 +101,7 @@ class SemiLagrangianEngine(SerialEngine):
             return dev
         return np.asarray(policy, dtype=np.float64)
 
-    def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
+    def solve(self, penalty: Array | float, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Primal:
         p = self.problem
         sol = solve_hjb_sl(self.grid, dynamics=p.dynamics, cost=p.cost, kappa=p.kappa,

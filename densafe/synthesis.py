@@ -786,19 +786,18 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
     """
     t0 = time.perf_counter()
     problem, vol = engine.problem, engine.grid.cell_volume
-    dens = engine.adjoint(policy, {})
-    rho = dens.density
+    rho = engine.adjoint(policy, {}).density
     c_u = np.asarray(problem.cost(engine.x, policy), dtype=float)
     cost = engine.sum(float(np.sum(rho * c_u))) * vol
     m_star = engine.sum(float(np.sum(rho[engine.danger]))) * vol
-    ones = np.ones(engine.danger.shape)
+    del rho, c_u  # not held through the solves below (16 B/node)
     V0: Array | None = None
     u0: Array | None = policy
     probes: list[dict[str, float]] = []
 
     def g(lam: float) -> float:
         nonlocal V0, u0
-        sol = engine.solve(lam * ones, engine.danger, V0, u0)
+        sol = engine.solve(lam, engine.danger, V0, u0)  # lam 1_Xd: no field held
         V0, u0 = sol.value, sol.policy
         if not sol.converged:
             probes.append({"lambda": lam, "g": float("nan")})

@@ -1201,12 +1201,13 @@ class PetscEngine(Engine):
                 "ksp": (self.ksp or KSPSettings()).label}
 
     # the primal and the dual
-    def solve(self, penalty: Array, penalty_set: NDArray[np.bool_] | None,
+    def solve(self, penalty: Array | float, penalty_set: NDArray[np.bool_] | None,
               value: Array | None, policy: Array | None) -> Any:
         from densafe.engine import Primal
 
         field = penalty if penalty_set is None else penalty * penalty_set
-        sol = self.pi.solve(np.asarray(field, dtype=float), initial_value=value,
+        field = np.broadcast_to(np.asarray(field, dtype=float), self.danger.shape)
+        sol = self.pi.solve(np.ascontiguousarray(field), initial_value=value,
                             initial_policy=policy)
         res = float(sol.residual_history[-1]) if sol.residual_history else None
         return Primal(sol.value, sol.policy, sol.iterations, bool(sol.converged),

@@ -50,6 +50,8 @@ from densafe.hjb.compact import UpwindSystem
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil, system_matrix
 from densafe.integrators import rk4_step
+from densafe.policy import GridPolicy
+from densafe.problem import ControlAffine
 from densafe.resources import check_memory, check_steps
 from densafe.signals import check_interrupt
 from densafe.supply import Supply, as_generator
@@ -698,10 +700,24 @@ def check_sampling_interval(
 
 
 # ------------------------------------------------------------------------- adjoint
+#: Nodes per batch of the adjoint's drift (typed dynamics and a grid policy).
+_DRIFT_SLAB = 1 << 14
+
+
 def _drift_on_grid(grid: Grid, dynamics: Any, policy: Any) -> Array:
     shape = (grid.ndim,) + grid.shape
     if isinstance(dynamics, np.ndarray) and policy is None:
         drift = np.asarray(dynamics, dtype=float)
+    elif isinstance(dynamics, ControlAffine) and isinstance(policy, GridPolicy):
+        # both pointwise: the nodes and the temporaries a slab of axis 0 at a time
+        drift = np.empty(shape)
+        step = max(1, _DRIFT_SLAB // max(1, grid.size // grid.shape[0]))
+        f = _as_closed_loop(dynamics, policy)
+        for a in range(0, grid.shape[0], step):
+            sl = slice(a, min(a + step, grid.shape[0]))
+            X = grid.points(sl)
+            drift[:, sl] = np.asarray(f(X.reshape(grid.ndim, -1)),
+                                      dtype=float).reshape(X.shape)
     else:
         X = grid.points().reshape(grid.ndim, -1)
         drift = np.asarray(_as_closed_loop(dynamics, policy)(X), dtype=float).reshape(shape)
