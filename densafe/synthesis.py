@@ -758,6 +758,12 @@ def _checks(st: SynthesisSettings, method: DensityMethod, fraction: float, exces
 
 
 # --------------------------------------------------------------------- optimality
+#: Where each HJB solve of :func:`optimality_report` starts: ``"nearest"``, the solution
+#: at the nearer (in log lambda) of the golden section's two interior points; ``"last"``,
+#: the previous probe's (the earlier rule, kept for ``benchmarks/optimality.py``).
+_WARM_START = "nearest"
+
+
 def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
                       sigma_hint: float, scale: float, solves: int,
                       unconstrained: float | None = None) -> dict[str, Any]:
@@ -791,27 +797,47 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
     cost = engine.sum(float(np.sum(rho * c_u))) * vol
     m_star = engine.sum(float(np.sum(rho[engine.danger]))) * vol
     del rho, c_u  # not held through the solves below (16 B/node)
-    V0: Array | None = None
-    u0: Array | None = policy
+    # warm starts: the solutions at the golden section's two interior points (keyed by
+    # log lambda, -inf for lambda = 0); each probe starts from the nearest of them
+    warm: dict[float, tuple[Array, Array]] = {}
     probes: list[dict[str, float]] = []
 
-    def g(lam: float) -> float:
-        nonlocal V0, u0
+    def start(t: float) -> tuple[Array | None, Array]:
+        if not warm:
+            return None, policy
+        keys = list(warm)
+        if _WARM_START == "last":
+            return warm[keys[-1]]
+        dist = [abs(t - k) if math.isfinite(t) and math.isfinite(k) else math.inf
+                for k in keys]
+        best_k = min(range(len(keys)), key=lambda i: (dist[i], -i))  # ties: the latest
+        return warm[keys[best_k]]
+
+    def g(t: float) -> float:
+        lam = 0.0 if t == -math.inf else math.exp(t)
+        ts = time.perf_counter()
+        V0, u0 = start(t)
         sol = engine.solve(lam, engine.danger, V0, u0)  # lam 1_Xd: no field held
-        V0, u0 = sol.value, sol.policy
+        del V0, u0
+        warm[t] = (sol.value, sol.policy)
+        rec = {"evaluations": sol.iterations, "seconds": time.perf_counter() - ts}
         if not sol.converged:
-            probes.append({"lambda": lam, "g": float("nan")})
+            probes.append({"lambda": lam, "g": float("nan")} | rec)
             return -math.inf
         val = engine.sum(float(np.sum(engine.phi * sol.value))) * vol - lam * m_star
-        probes.append({"lambda": lam, "g": val})
+        probes.append({"lambda": lam, "g": val} | rec)
         return val
+
+    def keep(*ts: float) -> None:
+        for k in [k for k in warm if k not in ts]:
+            del warm[k]
 
     best = -math.inf
     if unconstrained is not None:
         best = unconstrained
         probes.append({"lambda": 0.0, "g": unconstrained})
     elif solves > 0:
-        best = g(0.0)
+        best = g(-math.inf)
     left = max(solves - (0 if unconstrained is not None else 1), 0)
     if left > 0 and m_star >= 0:
         # golden section on log lambda over [S 2^-12, max(sigma, S) 2^6]
@@ -819,17 +845,19 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
             + 6 * math.log(2)
         r = (math.sqrt(5) - 1) / 2
         c, d = b - r * (b - a), a + r * (b - a)
-        gc, gd = g(math.exp(c)), g(math.exp(d))
+        gc = g(c)
+        gd = g(d)
         left -= 2
         while left > 0:
+            keep(c, d)
             if gc >= gd:
                 b, d, gd = d, c, gc
                 c = b - r * (b - a)
-                gc = g(math.exp(c))
+                gc = g(c)
             else:
                 a, c, gc = c, d, gd
                 d = a + r * (b - a)
-                gd = g(math.exp(d))
+                gd = g(d)
             left -= 1
         best = max(best, gc, gd)
     lower = best if math.isfinite(best) else None
@@ -857,7 +885,7 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
                   "cost of any policy whose model danger mass is at most the returned "
                   "policy's (weak Lagrangian duality, lambda 1_Xd); not the continuous "
                   "problem",
-        "probes": [{"lambda": q["lambda"], "g": q["g"] / per} for q in probes],
+        "probes": [q | {"g": q["g"] / per} for q in probes],
         "seconds": time.perf_counter() - t0,
     }
 
