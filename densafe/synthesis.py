@@ -758,12 +758,6 @@ def _checks(st: SynthesisSettings, method: DensityMethod, fraction: float, exces
 
 
 # --------------------------------------------------------------------- optimality
-#: Where each HJB solve of :func:`optimality_report` starts: ``"nearest"``, the solution
-#: at the nearer (in log lambda) of the golden section's two interior points; ``"last"``,
-#: the previous probe's (the earlier rule, kept for ``benchmarks/optimality.py``).
-_WARM_START = "nearest"
-
-
 def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
                       sigma_hint: float, scale: float, solves: int,
                       unconstrained: float | None = None) -> dict[str, Any]:
@@ -797,29 +791,17 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
     cost = engine.sum(float(np.sum(rho * c_u))) * vol
     m_star = engine.sum(float(np.sum(rho[engine.danger]))) * vol
     del rho, c_u  # not held through the solves below (16 B/node)
-    # warm starts: the solutions at the golden section's two interior points (keyed by
-    # log lambda, -inf for lambda = 0); each probe starts from the nearest of them
-    warm: dict[float, tuple[Array, Array]] = {}
+    # each probe starts from the previous probe's solution (the nearer of the golden
+    # section's interior points instead saved nothing and moved g by 4e-6: BENCHMARKS.md)
+    V0: Array | None = None
+    u0: Array | None = policy
     probes: list[dict[str, float]] = []
 
-    def start(t: float) -> tuple[Array | None, Array]:
-        if not warm:
-            return None, policy
-        keys = list(warm)
-        if _WARM_START == "last":
-            return warm[keys[-1]]
-        dist = [abs(t - k) if math.isfinite(t) and math.isfinite(k) else math.inf
-                for k in keys]
-        best_k = min(range(len(keys)), key=lambda i: (dist[i], -i))  # ties: the latest
-        return warm[keys[best_k]]
-
-    def g(t: float) -> float:
-        lam = 0.0 if t == -math.inf else math.exp(t)
+    def g(lam: float) -> float:
+        nonlocal V0, u0
         ts = time.perf_counter()
-        V0, u0 = start(t)
         sol = engine.solve(lam, engine.danger, V0, u0)  # lam 1_Xd: no field held
-        del V0, u0
-        warm[t] = (sol.value, sol.policy)
+        V0, u0 = sol.value, sol.policy
         rec = {"evaluations": sol.iterations, "seconds": time.perf_counter() - ts}
         if not sol.converged:
             probes.append({"lambda": lam, "g": float("nan")} | rec)
@@ -828,16 +810,12 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
         probes.append({"lambda": lam, "g": val} | rec)
         return val
 
-    def keep(*ts: float) -> None:
-        for k in [k for k in warm if k not in ts]:
-            del warm[k]
-
     best = -math.inf
     if unconstrained is not None:
         best = unconstrained
         probes.append({"lambda": 0.0, "g": unconstrained})
     elif solves > 0:
-        best = g(-math.inf)
+        best = g(0.0)
     left = max(solves - (0 if unconstrained is not None else 1), 0)
     if left > 0 and m_star >= 0:
         # golden section on log lambda over [S 2^-12, max(sigma, S) 2^6]
@@ -845,19 +823,17 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
             + 6 * math.log(2)
         r = (math.sqrt(5) - 1) / 2
         c, d = b - r * (b - a), a + r * (b - a)
-        gc = g(c)
-        gd = g(d)
+        gc, gd = g(math.exp(c)), g(math.exp(d))
         left -= 2
         while left > 0:
-            keep(c, d)
             if gc >= gd:
                 b, d, gd = d, c, gc
                 c = b - r * (b - a)
-                gc = g(c)
+                gc = g(math.exp(c))
             else:
                 a, c, gc = c, d, gd
                 d = a + r * (b - a)
-                gd = g(d)
+                gd = g(math.exp(d))
             left -= 1
         best = max(best, gc, gd)
     lower = best if math.isfinite(best) else None
