@@ -181,3 +181,40 @@ def test_kde_agrees_with_adjoint_mass_and_shape():
         stationary_density(g, DYN, pol, sup, KAPPA, method="kde", bogus=1)
     with pytest.raises(ValueError, match="method"):
         stationary_density(g, DYN, pol, sup, KAPPA, method="nope")
+
+
+def test_the_drift_in_slabs_changes_no_bit(monkeypatch):
+    """The adjoint evaluates typed dynamics a slab of nodes at a time (their temporaries
+    on the whole grid were above the solve's memory): with slabs of a few nodes, the
+    whole grid in one slab, the Dirichlet engine's drift and the grid policy's, rho is
+    the same bit for bit, and it is the transpose of the primal's chain (mass, duality)."""
+    from densafe import engine as eng_mod
+    from densafe.density import stationary as st_mod
+    from densafe.engine import SerialEngine
+    from densafe.scenario import load_scenario
+
+    rr = load_scenario("segway", ["grid.shape=[13, 6, 7, 6]"]).resolve()
+    prob, grid = rr.problem, rr.grid
+    assert isinstance(prob.dynamics, ControlAffine)
+    rng = np.random.default_rng(3)
+    lo, hi = prob.u_lo, prob.u_hi
+    pol = rng.uniform(lo[0], hi[0], size=(1,) + grid.shape)
+    eng = SerialEngine(prob, grid)
+    out = {}
+    for slab in (37, 10**9):
+        monkeypatch.setattr(st_mod, "_DRIFT_SLAB", slab)
+        monkeypatch.setattr(eng_mod, "_ADJOINT_SLAB", slab)
+        eng.known = None
+        plain = eng.adjoint(pol, {"solver": "iterative"}).density
+        eng.known = np.zeros(grid.shape, bool)
+        eng.known[:3] = True
+        pinned = eng.adjoint(pol, {"solver": "iterative"}).density
+        out[slab] = (plain, pinned)
+    for a, b in zip(out[37], out[10**9], strict=True):
+        np.testing.assert_array_equal(a, b)
+    # the Dirichlet adjoint against a direct solve of the pinned chain's transpose
+    f = np.asarray(prob.dynamics(grid.points().reshape(4, -1), pol.reshape(1, -1)))
+    f[:, eng.known.ravel()] = 0.0
+    direct = density_adjoint(grid, f.reshape((4,) + grid.shape), None, prob.supply,
+                             prob.kappa, solver="direct").density
+    assert np.max(np.abs(out[37][1] - direct)) <= 1e-9 * np.max(direct)
