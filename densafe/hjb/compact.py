@@ -33,7 +33,9 @@ That is ``8 n + 32`` B/node [64 in 4-D] against ``8 (2n+1) + 16 n + 16`` [152] f
 table and its factors. BiCGSTAB adds six vectors and the transformed right-hand side (56).
 Every other use (``S``, ``to_csr``, ``transpose``, Jacobi, multigrid, another ordering)
 builds the slot table on first use, equal entry by entry to
-:meth:`densafe.hjb.stencil.StencilSystem.from_drift` (tested).
+:meth:`densafe.hjb.stencil.StencilSystem.from_drift` (tested). The transpose ``M^T`` (the
+discrete adjoint's matrix) is solved on the same tables by :meth:`UpwindSystem.transposed`
+(:class:`TransposedUpwindSystem`: the same 64 B/node, ILU(0) the transpose of ``M``'s).
 """
 
 from __future__ import annotations

@@ -69,9 +69,10 @@ multigrid (``"mg"`` only)      ~``0.3 (S + ILU)``     coarse levels (<= 1/2 of t
 In all, about 152 B/node of tables [4-D] held while the solve runs, plus the Krylov
 vectors. The upwind system of policy iteration is held instead in the compact form of
 :mod:`densafe.hjb.compact` (``8 n + 32`` B/node [64], no slot table; the same matrix, the
-same ILU(0), the same iterations), which implements :class:`SplitILU` directly; the slot
-table of :mod:`densafe.hjb.stencil` serves every other matrix (the adjoint's transpose,
-coarse multigrid levels, any :class:`StencilSystem` given by a user).
+same ILU(0), the same iterations), which implements :class:`SplitILU` directly, and so
+is the discrete adjoint's transpose (:class:`densafe.hjb.compact.TransposedUpwindSystem`,
+the same tables read column-wise); the slot table of :mod:`densafe.hjb.stencil` serves
+every other matrix (coarse multigrid levels, any :class:`StencilSystem` given by a user).
 
 **Periodic axes.** On a periodic axis the neighbours across the seam are not at the fixed
 slot offsets. Those couplings (only on the boundary faces of periodic axes) are held as a
