@@ -795,25 +795,28 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
     """
     t0 = time.perf_counter()
     problem, vol = engine.problem, engine.grid.cell_volume
-    dens = engine.adjoint(policy, {})
-    rho = dens.density
+    rho = engine.adjoint(policy, {}).density
     c_u = engine.running_cost(policy)
     cost = engine.sum(float(np.sum(rho * c_u))) * vol
     m_star = engine.sum(float(np.sum(rho[engine.danger]))) * vol
-    ones = np.ones(engine.danger.shape)
+    del rho, c_u  # not held through the solves below (16 B/node)
+    # each probe starts from the previous probe's solution (the nearer of the golden
+    # section's interior points instead saved nothing and moved g by 4e-6: BENCHMARKS.md)
     V0: Array | None = None
     u0: Array | None = policy
     probes: list[dict[str, float]] = []
 
     def g(lam: float) -> float:
         nonlocal V0, u0
-        sol = engine.solve(lam * ones, engine.danger, V0, u0)
+        ts = time.perf_counter()
+        sol = engine.solve(lam, engine.danger, V0, u0)  # lam 1_Xd: no field held
         V0, u0 = sol.value, sol.policy
+        rec = {"evaluations": sol.iterations, "seconds": time.perf_counter() - ts}
         if not sol.converged:
-            probes.append({"lambda": lam, "g": float("nan")})
+            probes.append({"lambda": lam, "g": float("nan")} | rec)
             return -math.inf
         val = engine.sum(float(np.sum(engine.phi * sol.value))) * vol - lam * m_star
-        probes.append({"lambda": lam, "g": val})
+        probes.append({"lambda": lam, "g": val} | rec)
         return val
 
     best = -math.inf
@@ -867,7 +870,7 @@ def optimality_report(engine: Engine, method: DensityMethod, policy: Array,
                   "cost of any policy whose model danger mass is at most the returned "
                   "policy's (weak Lagrangian duality, lambda 1_Xd); not the continuous "
                   "problem",
-        "probes": [{"lambda": q["lambda"], "g": q["g"] / per} for q in probes],
+        "probes": [q | {"g": q["g"] / per} for q in probes],
         "seconds": time.perf_counter() - t0,
     }
 
