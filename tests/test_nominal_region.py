@@ -355,3 +355,33 @@ def test_dirichlet_values_equal_the_problem_built_with_their_cost_there():
         with pytest.raises(InvalidInput, match="known_value"):
             solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
                       known=known, known_policy=u0, known_value=bad)
+
+
+def test_a_saturated_loop_joins_only_where_it_costs_no_more_than_the_free_optimum():
+    """x1 periodic, x1' = u1, x2' = u2, u0 = (1 + 2 (1 - cos x1), -x2), |u| <= 1: the loop of
+    clip(u0) circles x1 at full speed through costly states forever, while stopping near
+    x1 = 0 costs about 1 per unit time, so the grid's own optimum without a penalty is below
+    the loop's cost at most nodes. Those stay the scheme's; the region keeps the others,
+    with their Dirichlet value the loop's cost."""
+    grid = Grid([0.0, -2.0], [2 * np.pi, 2.0], (32, 21), periodic=[True, False])
+
+    def u0(z):
+        return np.stack([1.0 + 2.0 * (1.0 - np.cos(z[0])), -z[1]])
+
+    prob = SafeControlProblem(
+        dynamics=ControlAffine(lambda z: np.zeros_like(z),
+                               lambda z: np.broadcast_to(np.eye(2).reshape(
+                                   (2, 2) + (1,) * (z.ndim - 1)), (2, 2) + z.shape[1:])),
+        cost=QuadraticCost(R=np.eye(2), reference=u0), kappa=1.0,
+        u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0], danger=lambda z: z[1] >= 1.6,
+        supply=TruncatedGaussian([3.0, 0.5], [0.01, 0.01], [2.8, 0.3], [3.2, 0.7]))
+    res = synthesize(prob, grid, progress=False, max_iter=5, density="adjoint")
+    danger = prob.danger_mask(grid)
+    loops, value = nominal_loops(prob, grid, danger, 3.0 * np.asarray(grid.spacing),
+                                 saturated=True)
+    free = solve_hjb(grid, dynamics=prob.dynamics, cost=prob.cost, kappa=1.0,
+                     u_lo=prob.u_lo, u_hi=prob.u_hi, sigma=0.0, danger=danger).value
+    keep = loops & ((value <= 0) | (value <= free))
+    assert 0 < keep.sum() < loops.sum()  # the rule took some loops and left others
+    assert res.nominal_region_nodes == int(keep.sum())
+    np.testing.assert_array_equal(res.value[keep], value[keep])
