@@ -158,6 +158,7 @@ def test_gain_grid_uses_symmetric_pairs_once():
     assert gain_grid(2, [2, 1]) == [(1.0, 1.0), (1.0, 2.0), (2.0, 2.0)]
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_acc_cbf_qp_is_safe_and_reaches_v_lead():
     sc = load_scenario("acc")
     cbf, info = tune_cbf(sc, n_tuning=12)

@@ -43,6 +43,7 @@ def test_run_writes_every_file_verifies_and_resumes(tmp_path, capsys):
     assert code == (0 if ver["controllers"]["u*"]["n_unsafe"] == 0 else 1)
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_resume_equals_an_uninterrupted_run(tmp_path):
     # the checkpoint's fingerprint is the problem and the settings that change the
     # iterates, so a larger max_iter resumes (it used to be refused: "problem differ")
@@ -59,6 +60,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
             np.testing.assert_array_equal(a[key], b[key])
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_example_user_file_converges_and_verifies_safe(tmp_path):
     out = tmp_path / "planar"
     code = main(["run", "examples/planar.toml", "--out", str(out), "--quiet",

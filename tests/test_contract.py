@@ -49,6 +49,7 @@ def _system(d: Path, source: Path, extra: str = "", name: str = "robot") -> Path
 
 
 # ---------------------------------------------------------------------- end to end
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_a_robot_runs_end_to_end_and_matches_the_old_style_module_bit_for_bit(tmp_path):
     new = _system(tmp_path / "new", PLANAR)
     old = _system(tmp_path / "old", OLD_PLANAR)
@@ -261,6 +262,7 @@ def test_the_record_keeps_the_old_vector_layout():
 
 
 # ---------------------------------------------------------------------- typing
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 @pytest.mark.skipif(importlib.util.find_spec("mypy") is None, reason="mypy not installed")
 def test_mypy_strict_passes_on_the_contract_and_a_user_file_with_no_explicit_any():
     files = ["densafe/systems/base.py", "examples/planar.py"]

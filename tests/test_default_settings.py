@@ -71,11 +71,13 @@ def speed_limit_problem() -> tuple[SafeControlProblem, Grid]:
     return problem, Grid([-2, -1], [2, 1], (81, 81))
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_readme_speed_limit_converges_with_defaults():
     problem, grid = speed_limit_problem()
     _check(problem, grid, {"n_trajectories": 1000, "t_s": 0.02})
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_two_input_integrator_converges_with_defaults():
     # x' = u, |u_i| <= 1, toward (2, 0) through a disc at the origin
     F = ControlAffine.linear(np.zeros((2, 2)), np.eye(2))

@@ -11,6 +11,7 @@ from densafe.cli import main
 from densafe.template import write_template
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_init_writes_a_system_that_runs_safe_and_live(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["init", "mybot"]) == 0

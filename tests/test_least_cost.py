@@ -218,6 +218,7 @@ def test_t_s_too_coarse_is_refused_before_the_first_iteration():
     assert calls == []
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_resume_in_the_refinement_equals_the_uninterrupted_run(tmp_path):
     prob, grid, *_ = wall_problem()
     kw = dict(density_options=KDE, progress=False)
@@ -236,6 +237,7 @@ def test_resume_in_the_refinement_equals_the_uninterrupted_run(tmp_path):
     np.testing.assert_array_equal(again.policy, full.policy)
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_resume_with_a_new_estimator_restarts_from_sigma(tmp_path):
     prob, grid, *_ = wall_problem()
     kw = dict(progress=False)

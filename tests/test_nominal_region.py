@@ -65,7 +65,8 @@ def test_no_region_without_a_nominal_controller():
     assert _region(prob, 0.2) is None
 
 
-def test_dirichlet_rows_equal_the_problem_built_with_zero_dynamics_there():
+def _oscillator():
+    """A damped oscillator driven on its velocity, a box of danger, and a known region."""
     grid = Grid([-2.0, -1.0], [2.0, 1.0], (41, 21))
     x = grid.points()
     danger = (np.abs(x[0] - 1.0) < 0.3) & (np.abs(x[1]) < 0.3)
@@ -75,6 +76,11 @@ def test_dirichlet_rows_equal_the_problem_built_with_zero_dynamics_there():
     cost = QuadraticCost(R=[[1.0]], reference=lambda z: -0.5 * z[1:2])
     known = (x[0] < -1.0) & (np.abs(x[1]) < 0.5)
     u0 = np.clip(-0.5 * x[1:2], -2.0, 2.0)
+    return grid, x, danger, dyn, cost, known, u0
+
+
+def test_dirichlet_rows_equal_the_problem_built_with_zero_dynamics_there():
+    grid, x, danger, dyn, cost, known, u0 = _oscillator()
     sol = solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
                     sigma=50.0, danger=danger, known=known, known_policy=u0)
     assert sol.converged
@@ -330,15 +336,7 @@ def test_the_loop_cost_matches_a_fine_quadrature_of_the_exact_loop():
 def test_dirichlet_values_equal_the_problem_built_with_their_cost_there():
     """``known_value``: the rows of the region read ``kappa V = kappa V_known``, the same
     as zero dynamics and a running cost ``kappa V_known`` there (plain callables)."""
-    grid = Grid([-2.0, -1.0], [2.0, 1.0], (41, 21))
-    x = grid.points()
-    danger = (np.abs(x[0] - 1.0) < 0.3) & (np.abs(x[1]) < 0.3)
-    dyn = ControlAffine(lambda z: np.stack([z[1], -z[0] - z[1]]),
-                        lambda z: np.broadcast_to(np.array([[0.0], [1.0]]).reshape(
-                            (2, 1) + (1,) * (z.ndim - 1)), (2, 1) + z.shape[1:]))
-    cost = QuadraticCost(R=[[1.0]], reference=lambda z: -0.5 * z[1:2])
-    known = (x[0] < -1.0) & (np.abs(x[1]) < 0.5)
-    u0 = np.clip(-0.5 * x[1:2], -2.0, 2.0)
+    grid, x, danger, dyn, cost, known, u0 = _oscillator()
     vk = np.where(known, 0.3 + 0.1 * x[0] ** 2, 0.0)
     sol = solve_hjb(grid, dynamics=dyn, cost=cost, kappa=0.5, u_lo=[-2.0], u_hi=[2.0],
                     sigma=50.0, danger=danger, known=known, known_policy=u0, known_value=vk)

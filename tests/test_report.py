@@ -88,6 +88,7 @@ def dubins_json(tmp_path_factory):
     return out, code, so.getvalue(), se.getvalue()
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_report_html_is_valid_self_contained_and_follows_verify(dubins_json, capsys):
     out, code, _, _ = dubins_json
     assert code == 0

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from densafe.cli import main
 
 SMALL_ACC = ["--set", "grid.shape=[26,31]", "--set", "density.n_trajectories=200",
@@ -11,6 +13,7 @@ SMALL_ACC = ["--set", "grid.shape=[26,31]", "--set", "density.n_trajectories=200
              "--set", "synthesis.max_iter=2"]
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_verify_reports_robustness_and_margins(tmp_path, capsys):
     out = tmp_path / "acc"
     code = main(["run", "acc", "--out", str(out), "--quiet", *SMALL_ACC, "--set",

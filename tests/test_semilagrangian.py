@@ -229,6 +229,7 @@ def test_scenario_option():
             load(density)
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_algorithm_1_with_the_semi_lagrangian_adjoint():
     """The planar disc of tests/test_synthesis.py: converges, every check passed (the
     trajectory check simulates the returned policy). The primal is still the upwind HJB, so

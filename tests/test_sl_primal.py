@@ -158,6 +158,7 @@ def _planar():
                               {"name": "planar disc", "radius": 0.4})
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_algorithm_1_with_the_semi_lagrangian_engine_is_safe_in_simulation():
     from densafe.density import rollout
     from densafe.density.rollout import closed_loop

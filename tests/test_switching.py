@@ -208,6 +208,7 @@ def _check_centred(sc, res, n):
     return dmin
 
 
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 def test_centred_disc_commit_safe_in_an_independent_simulation(centred):
     sc, res = centred
     dmin = _check_centred(sc, res, 2000)

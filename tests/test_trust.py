@@ -516,6 +516,7 @@ def test_at_a_coarse_dt_the_unchecked_verification_misses_every_crash(tmp_path):
 
 
 # ====================================================================== 9. resume of a finished run
+@pytest.mark.slow  # > 10 s: make test-slow (the suite stays under 10 minutes)
 @pytest.mark.parametrize("case", ["converged", "max_iter"])
 def test_resume_after_an_interrupted_verification_adds_no_iteration(tmp_path, monkeypatch,
                                                                     capsys, case):
