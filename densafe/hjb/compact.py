@@ -40,6 +40,8 @@ discrete adjoint's matrix) is solved on the same tables by :meth:`UpwindSystem.t
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 from numpy.typing import NDArray
@@ -255,7 +257,67 @@ def _c_slot_table(H, diag, perm, flips, S):  # type: ignore[no-untyped-def]
 
 
 # ---------------------------------------------------------------------- the system
-class UpwindSystem(StencilSystem):
+class _CompactTables:
+    """What :class:`UpwindSystem` (``M``) and :class:`TransposedUpwindSystem` (``M^T``)
+    share: the compact tables ``H, diag, dinv`` in the reflected order ``flips``, the seam
+    lists, and the residual from them with the class's own kernel."""
+
+    # set by the subclasses (StencilSystem's seam lists and slot table among them)
+    H: Any
+    diag: Any
+    dinv: Any
+    flips: Any
+    strides: Any
+    shape: Any
+    seam_rows: Any
+    seam_slots: Any
+    seam_cols: Any
+    seam_vals: Any
+    _wr: Any
+    _wc: Any
+    _wraw: Any
+    _wv: Any
+    _t: Any
+    _y: Any
+    _S: Array | None
+    #: ``(H, diag, strides, wr, wc, wraw, x, b, out) -> b - A x`` in the reflected order
+    _residual_kernel: Any
+
+    @property
+    def size(self) -> int:
+        return int(self.H.shape[0])
+
+    def nbytes(self) -> dict[str, int]:
+        """The compact tables (shared by ``M`` and ``M^T``), this system's seam lists and
+        sweep scratch, and a slot table only once one was built."""
+        out = {"H": self.H.nbytes, "diag": self.diag.nbytes, "dinv": self.dinv.nbytes,
+               "seam": sum(a.nbytes for a in (self.seam_rows, self.seam_slots, self.seam_cols,
+                                              self.seam_vals, self._wr, self._wc,
+                                              self._wraw, self._wv)),
+               "scratch": self._t.nbytes + self._y.nbytes}
+        if self._S is not None:
+            out.update(super().nbytes())  # type: ignore[misc]
+        return out
+
+    def residual(self, x: Array, b: Array) -> Array:
+        """``b - A @ x`` (``A`` this system's matrix, ``M`` or ``M^T``) from the compact
+        tables."""
+        fl = self.flips
+        x = _reflect_vector(np.ascontiguousarray(x, dtype=float), self.shape, fl)
+        b = _reflect_vector(np.ascontiguousarray(b, dtype=float), self.shape, fl)
+        r = self._residual_kernel(self.H, self.diag, self.strides, self._wr, self._wc,
+                                  self._wraw, x, b, np.empty_like(x))
+        out: Array = _reflect_vector(r, self.shape, fl)
+        return out
+
+    def matvec(self, x: Array) -> Array:
+        """``A @ x`` from the compact tables."""
+        x = np.ascontiguousarray(x, dtype=float)
+        out: Array = -self.residual(x, np.zeros_like(x))
+        return out
+
+
+class UpwindSystem(_CompactTables, StencilSystem):
     """``kappa I - A_u`` of the upwind scheme in compact form (module docstring).
 
     A :class:`~densafe.hjb.stencil.StencilSystem`: :func:`~densafe.hjb.linsolve.
@@ -333,35 +395,7 @@ class UpwindSystem(StencilSystem):
                                     np.empty((self.H.shape[0], 2 * self.nd + 1)))
         return self._S
 
-    @property
-    def size(self) -> int:
-        return int(self.H.shape[0])
-
-    def nbytes(self) -> dict[str, int]:
-        out = {"H": self.H.nbytes, "diag": self.diag.nbytes, "dinv": self.dinv.nbytes,
-               "seam": sum(a.nbytes for a in (self.seam_rows, self.seam_slots, self.seam_cols,
-                                              self.seam_vals, self._wr, self._wc,
-                                              self._wraw, self._wv)),
-               "scratch": self._t.nbytes + self._y.nbytes}
-        if self._S is not None:
-            out.update(super().nbytes())
-        return out
-
-    def residual(self, x: Array, b: Array) -> Array:
-        """``b - M @ x`` from the compact tables."""
-        fl = self.flips
-        x = _reflect_vector(np.ascontiguousarray(x, dtype=float), self.shape, fl)
-        b = _reflect_vector(np.ascontiguousarray(b, dtype=float), self.shape, fl)
-        r = _c_residual(self.H, self.diag, self.strides, self._wr, self._wc, self._wraw,
-                        x, b, np.empty_like(x))
-        out: Array = _reflect_vector(r, self.shape, fl)
-        return out
-
-    def matvec(self, x: Array) -> Array:
-        """``M @ x`` from the compact tables."""
-        x = np.ascontiguousarray(x, dtype=float)
-        out: Array = -self.residual(x, np.zeros_like(x))
-        return out
+    _residual_kernel = staticmethod(_c_residual)
 
     def split_ilu(self, ordering: str = "auto") -> SplitILU | None:
         if ordering != self.ordering:
@@ -412,7 +446,7 @@ class _CompactILU:
         return float(_c_true_norm2(s.H, s.dinv, s.strides, r))
 
 
-class TransposedUpwindSystem(StencilSystem):
+class TransposedUpwindSystem(_CompactTables, StencilSystem):
     """``(kappa I - A_u)^T`` on the compact tables of an :class:`UpwindSystem`.
 
     The discrete adjoint's matrix without a slot table: row ``i`` of ``M^T`` gathers the
@@ -467,10 +501,6 @@ class TransposedUpwindSystem(StencilSystem):
         return self._S
 
     @property
-    def size(self) -> int:
-        return int(self.H.shape[0])
-
-    @property
     def diagonal(self) -> Array:
         """``(N,)`` the diagonal in the natural order (equal to ``M``'s)."""
         if self._diagonal is None:
@@ -478,33 +508,7 @@ class TransposedUpwindSystem(StencilSystem):
                 _reflect_vector(self.diag, self.shape, self.flips))
         return self._diagonal
 
-    def nbytes(self) -> dict[str, int]:
-        """The shared compact tables, this system's seam lists and sweep scratch, and a
-        slot table only once one was built."""
-        out = {"H": self.H.nbytes, "diag": self.diag.nbytes, "dinv": self.dinv.nbytes,
-               "seam": sum(a.nbytes for a in (self.seam_rows, self.seam_slots, self.seam_cols,
-                                              self.seam_vals, self._wr, self._wc,
-                                              self._wraw, self._wv)),
-               "scratch": self._t.nbytes + self._y.nbytes}
-        if self._S is not None:
-            out.update(super().nbytes())
-        return out
-
-    def residual(self, x: Array, b: Array) -> Array:
-        """``b - M^T @ x`` from the compact tables."""
-        fl = self.flips
-        x = _reflect_vector(np.ascontiguousarray(x, dtype=float), self.shape, fl)
-        b = _reflect_vector(np.ascontiguousarray(b, dtype=float), self.shape, fl)
-        r = _ct_residual(self.H, self.diag, self.strides, self._wr, self._wc, self._wraw,
-                         x, b, np.empty_like(x))
-        out: Array = _reflect_vector(r, self.shape, fl)
-        return out
-
-    def matvec(self, x: Array) -> Array:
-        """``M^T @ x`` from the compact tables."""
-        x = np.ascontiguousarray(x, dtype=float)
-        out: Array = -self.residual(x, np.zeros_like(x))
-        return out
+    _residual_kernel = staticmethod(_ct_residual)
 
     def split_ilu(self, ordering: str = "auto") -> SplitILU | None:
         if ordering != self.ordering:
