@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 import tracemalloc
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,7 +35,9 @@ from densafe.grid import Grid
 from densafe.hjb.compact import UpwindSystem
 from densafe.hjb.linsolve import LinearSolverSettings, StencilSystem, solve_linear
 from densafe.hjb.operator import UpwindStencil
-from densafe.scenario import load_scenario
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from compact import segway_u0_loop  # noqa: E402  (benchmarks/compact.py)
 
 
 def _slot_table(grid: Grid, drift: np.ndarray, phi: np.ndarray, kappa: float
@@ -49,17 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args(argv)
     shape = tuple(int(s) for s in args.shape.split("x"))
-    sc = load_scenario("segway")
-    pr = sc.problem()
-    grid = Grid(sc.grid_lo, sc.grid_hi, shape, periodic=list(sc.periodic))
-    x = grid.points()
-    lo, hi = pr.u_lo, pr.u_hi
-    sh = (-1,) + (1,) * grid.ndim
-    pol = np.clip(np.asarray(sc.nominal()(x), dtype=float).reshape((lo.size,) + grid.shape),
-                  lo.reshape(sh), hi.reshape(sh))
-    drift = np.asarray(pr.dynamics(x, pol), dtype=float)
-    c_u = np.asarray(pr.cost(x, pol), dtype=float).ravel()
-    del x, pol
+    pr, grid, drift, cost = segway_u0_loop(shape)
+    c_u = cost.ravel()
     phi = pr.supply.on_grid(grid)
     kappa = pr.kappa
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 
@@ -25,12 +26,10 @@ from densafe.hjb.operator import UpwindStencil
 from densafe.scenario import load_scenario
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--shape", default="97x28x35x24")
-    ap.add_argument("--repeats", type=int, default=4)
-    args = ap.parse_args(argv)
-    shape = tuple(int(s) for s in args.shape.split("x"))
+def segway_u0_loop(shape: tuple[int, ...]) -> tuple[Any, Grid, np.ndarray, np.ndarray]:
+    """``(problem, grid, drift, cost)``: the shipped Segway on a grid of ``shape`` under
+    its nominal controller clipped to the input box (the drift ``(n, *shape)`` and the
+    running cost ``shape`` at the nodes); shared with benchmarks/adjoint_compact.py."""
     sc = load_scenario("segway")
     pr = sc.problem()
     grid = Grid(sc.grid_lo, sc.grid_hi, shape, periodic=list(sc.periodic))
@@ -40,8 +39,19 @@ def main(argv: list[str] | None = None) -> int:
     pol = np.clip(np.asarray(sc.nominal()(x), dtype=float).reshape((lo.size,) + grid.shape),
                   lo.reshape(sh), hi.reshape(sh))
     drift = np.asarray(pr.dynamics(x, pol), dtype=float)
-    b = (np.asarray(pr.cost(x, pol), dtype=float) + 1e4 * pr.danger_mask(grid)).ravel()
-    del x, pol
+    cost = np.asarray(pr.cost(x, pol), dtype=float)
+    return pr, grid, drift, cost
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--shape", default="97x28x35x24")
+    ap.add_argument("--repeats", type=int, default=4)
+    args = ap.parse_args(argv)
+    shape = tuple(int(s) for s in args.shape.split("x"))
+    pr, grid, drift, cost = segway_u0_loop(shape)
+    b = (cost + 1e4 * pr.danger_mask(grid)).ravel()
+    del cost
     st = UpwindStencil(grid)
     table = StencilSystem.from_drift(st, drift, pr.kappa)
     compact = UpwindSystem(st, drift, pr.kappa)
