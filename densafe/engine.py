@@ -26,7 +26,7 @@ from densafe.density.rollout import closed_loop, horizon_steps, rollout
 from densafe.errors import InvalidInput
 from densafe.grid import Grid
 from densafe.hjb import HJBSettings, solve_hjb
-from densafe.integrators import rk4_stage, rk4_update
+from densafe.integrators import quad_diff, rk4_stage, rk4_update
 from densafe.policy import GridPolicy
 from densafe.problem import ControlAffine, SafeControlProblem
 from densafe.supply import as_generator
@@ -310,20 +310,6 @@ _REGION_CHUNK = 1 << 16  # nodes simulated at once by nominal_region
 _REGION_MIN_STEP = 2.0 ** -30
 
 
-@numba.njit(inline="always")
-def _clip_cost(u, u_lo, u_hi, R):  # type: ignore[no-untyped-def]
-    """``(clip(u) - u)^T R (clip(u) - u)``: eq. (26)'s cost of following ``u`` clipped to
-    the box ``[u_lo, u_hi]``, for the compiled region test."""
-    m = u.shape[0]
-    q = 0.0
-    for a in range(m):
-        da = min(max(u[a], u_lo[a]), u_hi[a]) - u[a]
-        for b in range(m):
-            db = min(max(u[b], u_lo[b]), u_hi[b]) - u[b]
-            q += da * R[a, b] * db
-    return q
-
-
 @numba.njit(error_model="numpy", nogil=True)
 def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, strides,  # type: ignore[no-untyped-def]
                    periodic, blo, bhi, near, u_lo, u_hi, R, cost_tol, cap, horizon,
@@ -340,6 +326,7 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
     stages' costs) when ``with_cost``, else 0."""
     n = lo.shape[0]
     m = u_lo.shape[0]
+    uc = np.empty(m)  # u0 clipped to the box
     x = np.empty(n)
     xs = np.empty(n)
     xn = np.empty(n)
@@ -379,15 +366,15 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
                 ok = False
                 break
             nominal(x, p, u)
-            q1 = _clip_cost(u, u_lo, u_hi, R)
+            for j in range(m):
+                uc[j] = min(max(u[j], u_lo[j]), u_hi[j])
+            q1 = quad_diff(uc, u, R)  # (clip(u0) - u0)^T R (clip(u0) - u0)
             if not q1 <= cost_tol:
                 ok = False
                 break
             if left <= 0.0:
                 break
-            for j in range(m):
-                u[j] = min(max(u[j], u_lo[j]), u_hi[j])
-            rhs(x, u, p, k1)
+            rhs(x, uc, p, k1)
             speed = 0.0
             for a in range(n):
                 speed = max(speed, abs(k1[a]) / dx[a])
@@ -400,20 +387,17 @@ def _region_kernel(rhs, nominal, distance, p, start, stop, lo, dx, shape, stride
                     for a in range(n):
                         xs[a] = rk4_stage(st, x[a], k1[a], k2[a], k3[a], hh, h)
                     nominal(xs, p, u)
-                    if st == 1:
-                        q2 = _clip_cost(u, u_lo, u_hi, R)
-                    elif st == 2:
-                        q3 = _clip_cost(u, u_lo, u_hi, R)
-                    else:
-                        q4 = _clip_cost(u, u_lo, u_hi, R)
                     for j in range(m):
-                        u[j] = min(max(u[j], u_lo[j]), u_hi[j])
+                        uc[j] = min(max(u[j], u_lo[j]), u_hi[j])
                     if st == 1:
-                        rhs(xs, u, p, k2)
+                        q2 = quad_diff(uc, u, R)
+                        rhs(xs, uc, p, k2)
                     elif st == 2:
-                        rhs(xs, u, p, k3)
+                        q3 = quad_diff(uc, u, R)
+                        rhs(xs, uc, p, k3)
                     else:
-                        rhs(xs, u, p, k4)
+                        q4 = quad_diff(uc, u, R)
+                        rhs(xs, uc, p, k4)
                 h6 = h / 6.0
                 within = True
                 for a in range(n):
