@@ -585,8 +585,8 @@ def nominal_loops(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bo
     glo, ghi = grid.lo[:, None], grid.hi[:, None]
     bounded = ~np.asarray(grid.periodic, bool)
 
-    def clean(xs: Array, uc: Array) -> NDArray[np.bool_]:
-        ok = np.asarray(cost(xs, uc), dtype=float) <= tol
+    def clean(xs: Array, c: Array) -> NDArray[np.bool_]:  # c: the running cost at xs
+        ok = c <= tol
         ok &= np.all(np.isfinite(xs), axis=0)
         if bounded.any():
             ok &= np.all((xs[bounded] >= glo[bounded]) & (xs[bounded] <= ghi[bounded]), axis=0)
@@ -606,18 +606,19 @@ def nominal_loops(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bo
         acc = np.zeros(stop - start)  # the discounted cost so far, per state
         while True:
             uc = nominal(x)  # u0 at the states: the cost test, then RK4's first stage
-            keep = clean(x, uc)
+            cx = np.asarray(cost(x, uc), dtype=float)
+            keep = clean(x, cx)
             done = keep & (left <= 0.0)
             region[alive[done]] = True
             value[alive[done]] = acc[done]
             keep &= ~done
-            alive, x, uc, left, acc = (alive[keep], x[:, keep], uc[:, keep], left[keep],
-                                       acc[keep])
+            alive, x, uc, cx, left, acc = (alive[keep], x[:, keep], uc[:, keep], cx[keep],
+                                           left[keep], acc[keep])
             if alive.size == 0:
                 break
             k1 = np.asarray(dyn(x, uc), dtype=float)
             xn, h, q = _region_step(closed, x, k1, left, cap, grid.spacing,
-                                    rate if with_cost else None, kappa)
+                                    rate if with_cost else None, kappa, cx)
             if with_cost:
                 acc += np.exp(-kappa * (T - left)) * q
             left = np.where(h == left, 0.0, left - h)
@@ -627,7 +628,7 @@ def nominal_loops(problem: SafeControlProblem, grid: Grid, danger: NDArray[np.bo
 
 def _region_step(closed: Any, x: Array, k1: Array, left: Array, cap: float,
                  spacing: Array, rate: Any = None, kappa: float = 0.0,
-                 ) -> tuple[Array, Array, Array | None]:
+                 c1: Array | None = None) -> tuple[Array, Array, Array | None]:
     """One step of :func:`nominal_loops`' loops (numpy; the kernel's own arithmetic).
 
     Each state ``x[:, i]`` (first stage ``k1[:, i]`` of ``closed``) steps by
@@ -635,8 +636,9 @@ def _region_step(closed: Any, x: Array, k1: Array, left: Array, cap: float,
     dx_k``), and halved while the RK4 step moves it more than half a cell on some axis;
     one that does so still at ``h < 2^-30 cap`` (or whose step is not finite) gets NaN,
     which the region's test rejects. Returns the new states (not wrapped), ``h``, and with
-    ``rate`` (the running cost at states) the step's cost discounted to its start, RK4's
-    weights on the four stages of the step taken (else None)."""
+    ``rate`` (the running cost at states) and ``c1`` (its value at ``x``) the step's cost
+    discounted to its start, RK4's weights on the four stages of the step taken (else
+    None)."""
     cells = np.asarray(spacing, dtype=float)[:, None]
     half = 0.5 * cells
 
@@ -666,10 +668,10 @@ def _region_step(closed: Any, x: Array, k1: Array, left: Array, cap: float,
         for st, new in zip(stages, redo, strict=True):
             st[:, idx] = new
         idx = idx[~np.all(np.abs(xn[:, idx] - x[:, idx]) <= half, axis=0)]
-    if rate is None:
+    if rate is None or c1 is None:
         return xn, h, None
     q2, q3, q4 = (rate(st) for st in stages)
-    q = (h / 6.0) * (rate(x) + 2.0 * (q2 + q3) * np.exp(-0.5 * kappa * h)
+    q = (h / 6.0) * (c1 + 2.0 * (q2 + q3) * np.exp(-0.5 * kappa * h)
                      + q4 * np.exp(-kappa * h))
     return xn, h, q
 

@@ -168,8 +168,8 @@ class SynthesisSettings:
         it).
     nominal_region_saturated : bool
         With ``nominal_region``: the region also takes the nodes whose ``u0`` loop
-        saturates the input box somewhere (still in the box and two half-widths from the
-        danger nodes), with the loop's own discounted cost as their Dirichlet value
+        saturates the input box somewhere (still in the box and as far from the danger
+        nodes), with the loop's own discounted cost as their Dirichlet value
         (``V = int exp(-kappa t) |clip(u0) - u0|^2_R dt``, ``u* = clip(u0)``;
         :func:`densafe.engine.nominal_loops`). Costs without a state cost only.
     primal : {"upwind", "semi-lagrangian"}
@@ -1169,9 +1169,9 @@ def _nominal_region(run: _Run, state: LoopState) -> None:
                 and first.get("sigma_max") == 0:
             free = state.value
         else:
-            free = eng.solve(np.zeros(run.grid.shape), eng.danger, None, None).value
-        region = region & ((value <= 0) | (value <= free))
-        loops = region, np.where(region, value, 0.0)
+            free = eng.solve(0.0, eng.danger, None, None).value
+        # a zero-cost loop always (V = 0 is exact there, whatever the solve's rounding)
+        loops = region & ((value <= 0) | (value <= free)), value  # set_known masks value
     run.known_nodes = 0 if loops is None else int(loops[0].sum())
     if loops is not None and loops[0].any():
         eng.set_known(*loops)
